@@ -156,14 +156,29 @@ def hip_world(walker: base.Walker, x: Array, foot: Array) -> tuple[Array, Array]
     return foot + pos, vel
 
 
+def closed_loop_field(walker: base.Walker, policy: Policy, params: Any,
+                      x: Array) -> tuple[Array, Array]:
+    """``(ẋ, u)`` of the closed loop ``ẋ = f(x, policy(params, x))``.
+
+    A policy with a ``closed_loop(walker, params, x) -> (ẋ, u)`` method (e.g. the HZD
+    controller, which shares the mass matrix between its torques and the dynamics) is
+    asked for both; any other policy is called and the walker's dynamics applied.
+    """
+    hook = getattr(policy, "closed_loop", None)
+    if hook is not None:
+        return hook(walker, params, x)
+    u = policy(params, x)
+    return walker.dynamics(x, u), u
+
+
 def _augmented_field(walker, policy, params, reward):
     n = walker.n_state
 
     def field(z: Array) -> Array:
         x = z[:n]
-        u = policy(params, x)
+        xdot, u = closed_loop_field(walker, policy, params, x)
         r = reward(walker, x, u) if reward is not None else jnp.zeros((), x.dtype)
-        return jnp.concatenate([walker.dynamics(x, u), r[None], jnp.dot(u, u)[None]])
+        return jnp.concatenate([xdot, r[None], jnp.dot(u, u)[None]])
 
     return field
 

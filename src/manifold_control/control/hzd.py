@@ -58,6 +58,7 @@ import numpy as np
 from jax import Array
 
 from manifold_control import _jax  # noqa: F401  (float64 before any array is made)
+from manifold_control.walkers.lagrangian import spd_solve
 from manifold_control.walkers.rabbit import Rabbit
 
 #: degree M of the Bézier virtual constraints (TAC)
@@ -229,11 +230,47 @@ def lie_derivatives(
     hd, hd1, hd2 = desired_jet(params, c @ q, overshoot)
     theta_dot = c @ qd
     jac = h0 - hd1[:, None] * c[None, :]
-    rhs = jnp.concatenate([walker.input_matrix(), walker.bias(q, qd)[:, None]], axis=1)
-    sol = jnp.linalg.solve(walker.mass_matrix(q), rhs)
+    d, bias = walker.dynamics_terms(q, qd)
+    sol = spd_solve(d, jnp.concatenate([walker.input_matrix(), bias[:, None]], axis=1))
     return LieDerivatives(
         h0 @ q - hd, jac @ qd, -hd2 * theta_dot**2 - jac @ sol[:, -1], jac @ sol[:, :-1]
     )
+
+
+def closed_loop(
+    walker: Rabbit, params: HZDParams, x: Array, v_fn: Any, overshoot: float = OVERSHOOT
+) -> tuple[Array, Array, Array]:
+    """The input-output linearizing torques and the accelerations they give, without a
+    matrix inverse: ``(u, q̈, D)``, u (4,), q̈ (5,), D (5, 5) the mass matrix at x.
+
+    The same numbers, to round-off, as ``u = (L_g L_f h)⁻¹ (v - L_f² h)`` of
+    :func:`lie_derivatives` followed by ``q̈ = D⁻¹ (B u - h)``, from one evaluation of D and
+    h = C q̇ + G: the outputs' second derivative ``ÿ = H0 q̈ - h_d' θ̈ - h_d'' θ̇² = v`` fixes
+    the actuated accelerations given θ̈, ``H0 q̈ = a + h_d' θ̈`` with ``a = v + h_d'' θ̇²``,
+    and θ̈ = c q̈ then fixes the unactuated one (c_N ≠ 0), so ``q̈ = p + θ̈ k`` is affine in
+    the scalar θ̈; the unactuated row of the dynamics, ``D_N q̈ + h_N = 0`` (no torque acts
+    on q1), gives ``θ̈ = -(D_N p + h_N)/(D_N k)``, and the actuated rows give
+    ``u = H0 (D q̈ + h)``. ``D_N k = 0`` exactly when L_g L_f h is singular.
+
+    Args:
+        walker: the model.
+        params: controller parameters.
+        x: (10,) state.
+        v_fn: the outer feedback ``v(y, ẏ)``.
+        overshoot: see :func:`desired_jet`.
+    """
+    q, qd = x[:5], x[5:]
+    c = jnp.asarray(C)
+    hd, hd1, hd2 = desired_jet(params, c @ q, overshoot)
+    theta_dot = c @ qd
+    d, bias = walker.dynamics_terms(q, qd)
+    a = v_fn(q[:4] - hd, qd[:4] - hd1 * theta_dot) + hd2 * theta_dot**2
+    c_a, c_n = c[:UNACTUATED], c[UNACTUATED]
+    p = jnp.concatenate([a, (-(c_a @ a) / c_n)[None]])
+    k = jnp.concatenate([hd1, ((1.0 - c_a @ hd1) / c_n)[None]])
+    theta_ddot = -(d[UNACTUATED] @ p + bias[UNACTUATED]) / (d[UNACTUATED] @ k)
+    qdd = p + theta_ddot * k
+    return (d @ qdd + bias)[:UNACTUATED], qdd, d
 
 
 def _signed_power(x: Array, p: float) -> Array:
@@ -305,15 +342,40 @@ class HZDPolicy:
         return finite_time_feedback(y, yd, self.epsilon, self.a)
 
     def unsaturated(self, params: HZDParams, x: Array) -> Array:
-        """``u = (L_g L_f h)⁻¹ (v - L_f² h)`` before saturation; x (10,) -> (4,)."""
-        lie = lie_derivatives(self.walker, params, x, self.overshoot)
-        return jnp.linalg.solve(lie.lglfh, self.v(lie.y, lie.lfh) - lie.lf2h)
+        """``u = (L_g L_f h)⁻¹ (v - L_f² h)`` before saturation; x (10,) -> (4,).
 
-    def __call__(self, params: HZDParams, x: Array) -> Array:
-        u = self.unsaturated(params, x)
+        Computed by :func:`closed_loop` (no 4 x 4 inverse), equal to the formula to
+        round-off.
+        """
+        return closed_loop(self.walker, params, x, self.v, self.overshoot)[0]
+
+    def _saturate(self, u: Array) -> Array:
         if self.torque_limit is None:
             return u
         return jnp.clip(u, -self.torque_limit, self.torque_limit)
+
+    def __call__(self, params: HZDParams, x: Array) -> Array:
+        return self._saturate(self.unsaturated(params, x))
+
+    def closed_loop(self, walker: Rabbit, params: HZDParams, x: Array) -> tuple[Array, Array]:
+        """``(ẋ, u)``: the closed loop's vector field on ``walker`` and the torques.
+
+        The simulator's hook (:func:`manifold_control.simulate.closed_loop_field`): the
+        same numbers, to round-off, as ``u = self(params, x)`` and
+        ``walker.dynamics(x, u)``, with the mass matrix and bias computed once and no
+        linear solve unless a torque saturates (then ``q̈`` is corrected by
+        ``D⁻¹ B (u_sat - u)``). A ``walker`` other than the controller's own model (a
+        model mismatch) takes the plain route.
+        """
+        if walker != self.walker:
+            u = self(params, x)
+            return walker.dynamics(x, u), u
+        u, qdd, d = closed_loop(walker, params, x, self.v, self.overshoot)
+        if self.torque_limit is not None:
+            u_sat = self._saturate(u)
+            qdd = qdd + spd_solve(d, walker.input_matrix() @ (u_sat - u))
+            u = u_sat
+        return jnp.concatenate([x[5:], qdd]), u
 
 
 # --- hybrid invariance ------------------------------------------------------------------

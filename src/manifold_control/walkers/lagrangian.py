@@ -46,6 +46,39 @@ from jax import Array
 BodiesFn = Callable[[Array], tuple[Array, Array]]
 
 
+def spd_solve(a: Array, b: Array) -> Array:
+    """Solve ``a x = b`` for a small symmetric positive definite ``a`` (n, n).
+
+    An unrolled Cholesky factorization ``a = L Lᵀ`` and two substitutions, written out
+    element by element (n is a compile-time constant, at most ~10 here): XLA fuses it
+    into a few kernels, several times cheaper on CPU than the LU custom calls of
+    ``jnp.linalg.solve`` for n = 5, and differentiable in every mode. Only the lower
+    triangle of ``a`` is read.
+
+    Args:
+        a: (n, n) symmetric positive definite.
+        b: (n,) or (n, k) right-hand side(s).
+
+    Returns:
+        x, shaped like b.
+    """
+    n = a.shape[0]
+    low = [[None] * n for _ in range(n)]
+    inv_diag = [None] * n
+    for j in range(n):
+        diag = jnp.sqrt(a[j, j] - sum(low[j][k] ** 2 for k in range(j)))
+        low[j][j], inv_diag[j] = diag, 1.0 / diag
+        for i in range(j + 1, n):
+            low[i][j] = (a[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv_diag[j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv_diag[i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
+    return jnp.stack(x)
+
+
 def _cross(r: Array, v: Array) -> Array:
     """z-component of the planar cross product; r, v: (..., 2) -> (...)."""
     return r[..., 0] * v[..., 1] - r[..., 1] * v[..., 0]
@@ -132,9 +165,31 @@ class PlanarChain:
         """Bias term h(q, q̇) = C(q, q̇) q̇ + G(q), so that D q̈ + h = τ; (n,), (n,) -> (n,)."""
         return self.coriolis(q, qd) + self.gravity_vector(q)
 
+    def dynamics_terms(self, q: Array, qd: Array) -> tuple[Array, Array]:
+        """Mass matrix D (n, n) and bias h = C q̇ + G (n,) together, from one Jacobian.
+
+        The same numbers as :meth:`mass_matrix` and :meth:`bias`, with the kinematic
+        Jacobians computed once for both.
+        """
+        jac, ang = self._jacobians(q)
+        acc, alpha = self._velocity_products(q, qd)
+        m, inertia = jnp.asarray(self.masses), jnp.asarray(self.inertias)
+        d = jnp.einsum("b,bki,bkj->ij", m, jac, jac) + jnp.einsum(
+            "b,bi,bj->ij", inertia, ang, ang
+        )
+        coriolis = jnp.einsum("b,bki,bk->i", m, jac, acc) + jnp.einsum(
+            "b,bi,b->i", inertia, ang, alpha
+        )
+        gravity = self.gravity * jnp.einsum("b,bi->i", m, jac[:, 1, :])
+        return d, coriolis + gravity
+
     def accelerations(self, q: Array, qd: Array, tau: Array) -> Array:
-        """Generalized accelerations q̈ = D⁻¹ (τ - h); q, qd, tau: (n,) -> (n,)."""
-        return jnp.linalg.solve(self.mass_matrix(q), tau - self.bias(q, qd))
+        """Generalized accelerations q̈ = D⁻¹ (τ - h); q, qd, tau: (n,) -> (n,).
+
+        D is factored by :func:`spd_solve` (Cholesky).
+        """
+        d, h = self.dynamics_terms(q, qd)
+        return spd_solve(d, tau - h)
 
     def base_force(self, q: Array, qd: Array, qdd: Array) -> Array:
         """Force (2,) the support exerts on the chain at its pinned base (the origin).

@@ -317,6 +317,10 @@ class Rabbit(base.Walker):
         """C(q, q̇) q̇ + G(q); q, qd: (5,) -> (5,)."""
         return self.chain.bias(q, qd)
 
+    def dynamics_terms(self, q: Array, qd: Array) -> tuple[Array, Array]:
+        """D(q) (5, 5) and C(q, q̇) q̇ + G(q) (5,) together (one Jacobian for both)."""
+        return self.chain.dynamics_terms(q, qd)
+
     def input_matrix(self) -> Array:
         """B (5, 4): the hip and knee torques act on q31, q32, q41, q42; none on q1."""
         return jnp.eye(5, 4)
