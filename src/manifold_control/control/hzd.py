@@ -55,7 +55,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array
+from jax import Array, lax
 
 from manifold_control import _jax  # noqa: F401  (float64 before any array is made)
 from manifold_control.walkers.lagrangian import spd_solve
@@ -125,6 +125,38 @@ def bezier(alpha: Array, s: Array) -> Array:
     return alpha @ (jnp.asarray(_BINOMIAL) * s_pow * r_pow[::-1])
 
 
+def _bernstein(degree: int, s: Array) -> Array:
+    """Bernstein basis ``C(d,k) s^k (1-s)^(d-k)``, k = 0..d, (d+1,); powers as running
+    products written out (differentiable at s = 0 and 1, one fused kernel)."""
+    s_pow, r_pow = [jnp.ones_like(s)], [jnp.ones_like(s)]
+    for _ in range(degree):
+        s_pow.append(s_pow[-1] * s)
+        r_pow.append(r_pow[-1] * (1.0 - s))
+    return jnp.stack([math.comb(degree, k) * s_pow[k] * r_pow[degree - k]
+                      for k in range(degree + 1)])
+
+
+def bezier_jet(alpha: Array, s: Array) -> tuple[Array, Array, Array]:
+    """``b(s)``, ``b'(s)``, ``b''(s)`` (each (4,)) of :func:`bezier`.
+
+    By the derivative formulas of the Bernstein basis, ``d/ds B_{k,M} = M (B_{k-1,M-1} -
+    B_{k,M-1})``: the same numbers as automatic differentiation to round-off, in a few
+    fused operations.
+    """
+    m = DEGREE
+    lower1, lower2 = _bernstein(m - 1, s), _bernstein(m - 2, s)
+
+    def at(basis, k):
+        return basis[k] if 0 <= k < basis.shape[0] else jnp.zeros_like(s)
+
+    first = [m * (at(lower1, k - 1) - at(lower1, k)) for k in range(m + 1)]
+    second = [m * (m - 1) * (at(lower2, k - 2) - 2.0 * at(lower2, k - 1) + at(lower2, k))
+              for k in range(m + 1)]
+    basis = jnp.stack([_bernstein(m, s), jnp.stack(first), jnp.stack(second)])  # (3, M+1)
+    jet = jnp.sum(alpha[None, :, :] * basis[:, None, :], axis=-1)  # (3, 4)
+    return jet[0], jet[1], jet[2]
+
+
 def phase(q: Array) -> Array:
     """θ = c q = -q31 - q41/2 - q1 (monotonically increasing over a step); q (5,) -> ()."""
     return jnp.asarray(C) @ q
@@ -146,8 +178,8 @@ def desired_jet(
 ) -> tuple[Array, Array, Array]:
     """h_d(θ) and its first two θ-derivatives, each (4,): the virtual constraints.
 
-    The Bézier polynomials are evaluated only at s clamped to [0, 1], their s-derivatives
-    by automatic differentiation (nested ``jax.jvp``). Outside [0, 1] (before the step's
+    The Bézier polynomials are evaluated only at s clamped to [0, 1], with their
+    s-derivatives (:func:`bezier_jet`). Outside [0, 1] (before the step's
     planned start or after its planned end, as on slopes) h_d is the second-order
     Taylor polynomial of b at the end it left, ``b + b' T + b'' T²/2``, in the smoothly
     saturated distance ``T = w tanh(d/w)`` (d the distance of s beyond that end,
@@ -164,12 +196,7 @@ def desired_jet(
     span = params.theta_minus - params.theta_plus
     s = normalized_phase(params, theta)
     inside = _clamp01(s)
-    one = jnp.ones_like(inside)
-
-    def slope(r):
-        return jax.jvp(lambda p: bezier(params.alpha, p), (r,), (one,))
-
-    (b, b1), (_, b2) = jax.jvp(slope, (inside,), (one,))
+    b, b1, b2 = bezier_jet(params.alpha, inside)
     t = jnp.tanh((s - inside) / overshoot)
     # T and its first two s-derivatives (all zero but T' = 1 inside [0, 1])
     reach, reach1, reach2 = overshoot * t, 1.0 - t**2, -2.0 * t * (1.0 - t**2) / overshoot
@@ -261,16 +288,19 @@ def closed_loop(
     """
     q, qd = x[:5], x[5:]
     c = jnp.asarray(C)
-    hd, hd1, hd2 = desired_jet(params, c @ q, overshoot)
-    theta_dot = c @ qd
+    # products with constants and 5-vectors as sums, not dots: on CPU every dot is a
+    # kernel call of its own, elementwise work fuses
+    hd, hd1, hd2 = desired_jet(params, jnp.sum(c * q), overshoot)
+    theta_dot = jnp.sum(c * qd)
     d, bias = walker.dynamics_terms(q, qd)
     a = v_fn(q[:4] - hd, qd[:4] - hd1 * theta_dot) + hd2 * theta_dot**2
     c_a, c_n = c[:UNACTUATED], c[UNACTUATED]
-    p = jnp.concatenate([a, (-(c_a @ a) / c_n)[None]])
-    k = jnp.concatenate([hd1, ((1.0 - c_a @ hd1) / c_n)[None]])
-    theta_ddot = -(d[UNACTUATED] @ p + bias[UNACTUATED]) / (d[UNACTUATED] @ k)
+    p = jnp.concatenate([a, (-jnp.sum(c_a * a) / c_n)[None]])
+    k = jnp.concatenate([hd1, ((1.0 - jnp.sum(c_a * hd1)) / c_n)[None]])
+    row = d[UNACTUATED]
+    theta_ddot = -(jnp.sum(row * p) + bias[UNACTUATED]) / jnp.sum(row * k)
     qdd = p + theta_ddot * k
-    return (d @ qdd + bias)[:UNACTUATED], qdd, d
+    return jnp.sum(d[:UNACTUATED] * qdd, axis=1) + bias[:UNACTUATED], qdd, d
 
 
 def _signed_power(x: Array, p: float) -> Array:
@@ -373,7 +403,10 @@ class HZDPolicy:
         u, qdd, d = closed_loop(walker, params, x, self.v, self.overshoot)
         if self.torque_limit is not None:
             u_sat = self._saturate(u)
-            qdd = qdd + spd_solve(d, walker.input_matrix() @ (u_sat - u))
+            # the solve only when a torque saturates (under vmap both branches run)
+            qdd = lax.cond(jnp.any(u_sat != u),
+                           lambda: qdd + spd_solve(d, jnp.concatenate([u_sat - u, jnp.zeros(1)])),
+                           lambda: qdd)
             u = u_sat
         return jnp.concatenate([x[5:], qdd]), u
 

@@ -234,9 +234,18 @@ def _mix_features(d: Array, log_w: Array) -> tuple[Array, Array]:
 
 
 def _mix(d: Array, log_w: Array, gains: Array) -> tuple[Array, Array]:
-    """Eq. 3 over P PEs: d (P, n), log_w (P,), gains (P, n+1, m) -> ((m,), lse ())."""
-    f, lse = _mix_features(d, log_w)
-    return f.reshape(-1) @ gains.reshape(-1, gains.shape[-1]), lse
+    """Eq. 3 over P PEs: d (P, n), log_w (P,), gains (P, n+1, m) -> ((m,), lse ()).
+
+    The local actions ``mu_i`` (eq. 1) first, then their weighted mean: the same numbers
+    as ``sum_ik F_ik G_ik`` (:func:`_mix_features`) to round-off, about twice as fast on
+    CPU (no (P, n+1) weighted regressor is formed).
+    """
+    top = jax.lax.stop_gradient(jnp.max(log_w))  # u is invariant to this shift
+    w = jnp.exp(log_w - top)
+    total = jnp.sum(w)
+    regressor = jnp.concatenate([jnp.ones_like(d[:, :1]), d], axis=1)
+    mu = jnp.einsum("ik,ikj->ij", regressor, gains)
+    return (w @ mu) / total, top + jnp.log(total)
 
 
 def features(params: ManifoldParams, x: Array) -> Array:
