@@ -89,3 +89,57 @@ def test_a_walker_that_cannot_settle_is_reported(compass, passive_ring):
     with pytest.raises(ring_mod.RingError, match="did not settle"):
         ring_mod.record_cycle(compass, simulate.ZeroPolicy(1), None, compass.default_state(),
                               incline=-0.3, options=OPTS)
+
+
+def test_taylor_fit_is_exact_for_a_linear_controller(compass, passive_ring):
+    # each PE's linear model is the target's first-order expansion, so a linear target
+    # is reproduced to round-off everywhere, on and off the cycle
+    k = jnp.array([0.3, -0.2, 0.05, 0.02])
+    lin = _Linear(k, 0.1)
+    taylor = dataclasses.replace(OPTS, fit="taylor")
+    r = ring_mod.build_ring(compass, lin, None, passive_ring.start_state, incline=PHI,
+                            options=taylor, scale=np.asarray(passive_ring.params.scale))
+    assert r.report["fit_method"] == "taylor"
+    assert r.report["fit_max_abs"] < 1e-12
+    assert r.report["fit_rel_rms_samples"] < 1e-12
+    x = jnp.asarray(r.cycle.states[::5]) + 0.05
+    u_ring = jax.vmap(lambda s: manifold.action(r.params, s))(x)
+    np.testing.assert_allclose(u_ring, jax.vmap(lambda s: lin(None, s))(x), atol=1e-12)
+
+
+def test_taylor_fit_of_a_nonlinear_controller_is_second_order(compass, passive_ring):
+    # a smooth nonlinear target: halving the PE spacing cuts the action error ~4x
+    errors = []
+    for n_pe in (20, 40):
+        opts = dataclasses.replace(OPTS, n_pe=n_pe, fit="taylor")
+        r = ring_mod.build_ring(compass, _Sine(), None, passive_ring.start_state, incline=PHI,
+                                options=opts, scale=np.asarray(passive_ring.params.scale))
+        errors.append(r.report["fit_max_abs"])
+    assert errors[1] < errors[0] / 2.5
+
+
+class _Sine:
+    def __call__(self, params, x):
+        return (0.2 * jnp.sin(3.0 * x[1]) + 0.1 * x[2] * x[3])[None]
+
+    def __hash__(self):
+        return 11
+
+    def __eq__(self, other):
+        return isinstance(other, _Sine)
+
+
+def test_mean_spacing_option_rescales_m(compass, passive_ring):
+    opts = dataclasses.replace(OPTS, mean_spacing=0.03)
+    r = ring_mod.build_ring(compass, simulate.ZeroPolicy(1), None, passive_ring.start_state,
+                            incline=PHI, options=opts)
+    assert r.report["mean_spacing"] == pytest.approx(0.03, rel=0.02)
+    ratio = np.asarray(r.params.scale) / np.asarray(passive_ring.params.scale)
+    np.testing.assert_allclose(ratio, ratio[0], rtol=1e-5)  # one global factor
+    # the sigma rule is scale-invariant: the same share
+    assert r.report["max_share"] == pytest.approx(passive_ring.report["max_share"], abs=1e-6)
+
+
+def test_unknown_fit_method_is_refused():
+    with pytest.raises(ValueError, match="ring fit must be one of"):
+        ring_mod.RingOptions(fit="magic")

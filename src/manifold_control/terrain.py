@@ -23,6 +23,7 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -226,21 +227,30 @@ def rough(
     profile: str = "sweep",
     n_tiles: int = 31,
     runup: float = DEFAULT_RUNUP,
+    waypoints: Sequence[float] | None = None,
 ) -> TileTerrain:
     """The paper's rough terrain: tiles of random length whose inclines differ by ``step``.
 
     ``profile="sweep"`` (the paper's Fig. 2): the incline goes from ``start`` to
     ``extreme`` one ``step`` per tile, then back to ``start``. ``profile="walk"``: a
     random walk of ``n_tiles`` tiles, each incline ``step`` above or below the previous
-    one, reflected to stay between ``start`` and ``extreme``. Tile lengths are uniform in
-    ``length_range``. All randomness comes from ``numpy.random.default_rng(seed)``.
+    one, reflected to stay between ``start`` and ``extreme``. ``waypoints`` (sweep only)
+    replaces the sweep's turn: the incline goes from ``start`` through each waypoint in
+    turn, one ``step`` per tile (the default is ``(extreme, start)``; RABBIT's terrain of
+    Fig. 3, from -0.05 to +0.15, is ``start=0, waypoints=(0.15, -0.05, 0)``). Tile lengths
+    are uniform in ``length_range``. All randomness comes from ``numpy.random.default_rng(seed)``.
     """
     rng = np.random.default_rng(seed)
     n_levels = round(abs(extreme - start) / step)
     direction = 1.0 if extreme >= start else -1.0
     levels = [start + direction * step * k for k in range(n_levels + 1)]
     if profile == "sweep":
-        inclines = levels + levels[-2::-1]
+        inclines = [start]
+        for target in (extreme, start) if waypoints is None else waypoints:
+            n = round(abs(target - inclines[-1]) / step)
+            sign = 1.0 if target >= inclines[-1] else -1.0
+            origin = inclines[-1]
+            inclines += [origin + sign * step * k for k in range(1, n + 1)]
     elif profile == "walk":
         k, idx = 0, []
         for _ in range(n_tiles):
@@ -257,6 +267,8 @@ def rough(
                   for length, p in zip(lengths, inclines, strict=True))
     info = {"generator": "rough", "seed": seed, "profile": profile, "start": start,
             "extreme": extreme, "step": step, "length_range": list(length_range)}
+    if waypoints is not None:
+        info["waypoints"] = [float(w) for w in waypoints]
     terrain = TileTerrain(tiles, runup, info)
     terrain.validate()
     return terrain

@@ -33,6 +33,10 @@ class RingError(RuntimeError):
     """The walker did not settle on a gait (it fell, or its strides did not converge)."""
 
 
+#: gain-fitting methods of :class:`RingOptions`
+FITS = ("regression", "taylor")
+
+
 @dataclass(frozen=True)
 class RingOptions:
     """How rings are built and relocated (every number a parameter)."""
@@ -45,6 +49,18 @@ class RingOptions:
     max_share: float = 0.4  #: sigma rule: no PE carries more of the action (Sec. III-A)
     ridge: float = 1e-10  #: Tikhonov weight of the gain regression
     dt: float = simulate.SimOptions().dt
+    #: how the gains are fitted: ``"regression"`` (least squares on the samples) or
+    #: ``"taylor"`` (each PE's linear model is the target's first-order expansion at its
+    #: center, by autodiff: the narrow-width limit of the regression, see :func:`taylor_gains`)
+    fit: str = "regression"
+    #: rescale the default M so the PEs' mean spacing is this (scaled units); ``None``
+    #: keeps the default (every state dimension spans 1 on the cycle). Only the ratio of
+    #: spacing to the sampling width matters: sigma follows the 40% rule either way.
+    mean_spacing: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.fit not in FITS:
+            raise InputError(f"ring fit must be one of {FITS}, got {self.fit!r}")
 
 
 @dataclass
@@ -119,10 +135,27 @@ def record_cycle(walker: base.Walker, policy: simulate.Policy, params: Any, x0: 
     return Cycle(states, start, t_imp, step, convergence)
 
 
-def default_scale(cycle: Cycle) -> np.ndarray:
-    """A diagonal M that gives every state dimension the same extent (1) on the cycle."""
+def default_scale(cycle: Cycle, n_pe: int | None = None,
+                  mean_spacing: float | None = None) -> np.ndarray:
+    """A diagonal M that gives every state dimension the same extent (1) on the cycle.
+
+    With ``mean_spacing`` (and ``n_pe``), M is then multiplied by one factor so that
+    ``n_pe`` PEs placed evenly along the cycle are ``mean_spacing`` apart on average.
+    """
     extent = np.ptp(cycle.states, axis=0)
-    return 1.0 / np.maximum(extent, 1e-3 * max(float(extent.max()), 1e-12))
+    scale = 1.0 / np.maximum(extent, 1e-3 * max(float(extent.max()), 1e-12))
+    if mean_spacing is None:
+        return scale
+    if n_pe is None or n_pe < 2:
+        raise ValueError("mean_spacing needs the number of PEs (>= 2)")
+    length = float(np.sum(np.linalg.norm(np.diff(cycle.states * scale, axis=0), axis=1)))
+    return scale * (mean_spacing * (n_pe - 1) / length)
+
+
+def manifold_spacing(params: manifold.ManifoldParams) -> float:
+    """Mean distance between consecutive PE centers, in the scaled space (M)."""
+    z = np.asarray(params.centers) * np.asarray(params.scale)
+    return float(np.mean(np.linalg.norm(np.diff(z, axis=0), axis=1)))
 
 
 def sample_around(states: np.ndarray, scale: np.ndarray, width: float, n_samples: int,
@@ -135,15 +168,50 @@ def sample_around(states: np.ndarray, scale: np.ndarray, width: float, n_samples
     return states[idx] + noise
 
 
+def taylor_gains(policy: simulate.Policy, params: Any, centers: np.ndarray,
+                 scale: np.ndarray) -> np.ndarray:
+    """Gains whose PE ``i`` is the first-order expansion of ``policy`` at its center.
+
+    ``mu_i(x) = u(c_i) + du/dx(c_i) (x - c_i)`` written in the scaled offsets of eq. 2,
+    ``d = M (x - c_i)``: ``G_i = [u(c_i); M^-1 du/dx(c_i)^T]``. This is what the least-
+    squares fit of :func:`manifold.fit_gains` tends to as the sampling width goes to 0;
+    the mixture (eq. 1) of these models matches the target to second order in the PE
+    spacing. Use it for targets that are strongly nonlinear a short way off the cycle
+    (RABBIT's HZD controller, whose phase clamp bends the torques near heel strike),
+    where wide-sample regression gives poorly conditioned gains.
+
+    Returns:
+        (N, n+1, m) gains.
+    """
+    c = jnp.asarray(centers, jnp.float64)
+    u0 = jax.vmap(lambda x: policy(params, x))(c)
+    jac = jax.vmap(jax.jacfwd(lambda x: policy(params, x)))(c)  # (N, m, n)
+    slopes = jnp.swapaxes(jac, 1, 2) / jnp.asarray(scale)[None, :, None]
+    return np.asarray(jnp.concatenate([u0[:, None, :], slopes], axis=1))
+
+
+def _sample_error(policy, params, ring_params, xs) -> float:
+    u_ring = jax.vmap(lambda x: manifold.action(ring_params, x))(jnp.asarray(xs))
+    u_ref = jax.vmap(lambda x: policy(params, x))(jnp.asarray(xs))
+    ref = float(jnp.sqrt(jnp.mean(u_ref**2)))
+    err = float(jnp.sqrt(jnp.mean((u_ring - u_ref) ** 2)))
+    return err / ref if ref > 0 else err
+
+
 def _fit(walker, policy, params, cycle, scale, sigma, options, rng, iteration, incline, label):
     centers = manifold.place_centers(cycle.states, options.n_pe, scale, closed=False)
     if sigma is None:
         sigma, share = manifold.choose_sigma(centers, scale, cycle.states, options.max_share)
     xs = sample_around(cycle.states, scale, options.width, options.samples_per_pe * options.n_pe,
                        rng)
-    targets = np.asarray(jax.vmap(lambda x: policy(params, x))(jnp.asarray(xs)))
-    gains, fit = manifold.fit_gains(centers, scale, sigma, xs, targets, ridge=options.ridge)
-    ring_params = manifold.make_params(centers, gains, scale, sigma)
+    if options.fit == "taylor":
+        gains = taylor_gains(policy, params, centers, scale)
+        ring_params = manifold.make_params(centers, gains, scale, sigma)
+        fit = {"rel_rms": _sample_error(policy, params, ring_params, xs)}
+    else:
+        targets = np.asarray(jax.vmap(lambda x: policy(params, x))(jnp.asarray(xs)))
+        gains, fit = manifold.fit_gains(centers, scale, sigma, xs, targets, ridge=options.ridge)
+        ring_params = manifold.make_params(centers, gains, scale, sigma)
     on_cycle = jnp.asarray(cycle.states)
     u_ring = jax.vmap(lambda x: manifold.action(ring_params, x))(on_cycle)
     u_ref = jax.vmap(lambda x: policy(params, x))(on_cycle)
@@ -156,6 +224,8 @@ def _fit(walker, policy, params, cycle, scale, sigma, options, rng, iteration, i
         "fit_rel_rms_samples": fit["rel_rms"],
         "max_share": manifold.max_share(ring_params, on_cycle),
         "sigma": float(sigma),
+        "mean_spacing": manifold_spacing(ring_params),
+        "fit_method": options.fit,
         "cycle_convergence": cycle.convergence,
     }
     return Ring(ring_params, incline, iteration, cycle.start, cycle, report)
@@ -176,7 +246,9 @@ def build_ring(walker: base.Walker, policy: simulate.Policy, params: Any, x0: An
     if options.n_pe < 3:
         raise InputError(f"a ring needs at least 3 PEs, got {options.n_pe}")
     cycle = record_cycle(walker, policy, params, x0, incline=incline, options=options)
-    scale = default_scale(cycle) if scale is None else np.asarray(scale, dtype=float)
+    if scale is None:
+        scale = default_scale(cycle, options.n_pe, options.mean_spacing)
+    scale = np.asarray(scale, dtype=float)
     return _fit(walker, policy, params, cycle, scale, sigma, options,
                 np.random.default_rng(seed), iteration, incline, "fit")
 

@@ -118,3 +118,28 @@ def walk_named(name: str, terrain_path: str, *, seconds: float | None = None,
     ground = terrain_mod.load(terrain_path)
     walker, policy, params, x0 = load_named_controller(name, model)
     return walk(walker, policy, params, x0, ground, seconds=seconds, name=name)
+
+
+def walk_many(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
+              grounds: list[terrain_mod.TileTerrain], *,
+              dt: float = simulate.SimOptions().dt) -> dict:
+    """Blind walks from ``x0`` over many tile terrains at once (``vmap`` over terrains).
+
+    Returns ``{"success_rate", "outcomes": {name: count}, "n"}``; a walk succeeds when
+    its stance foot reaches the end of its terrain within :func:`default_seconds`.
+    """
+    import jax
+
+    stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
+    seconds = max(default_seconds(g) for g in grounds)
+    opts = simulate.SimOptions(dt=dt, max_impacts=2, early_exit=True)
+    x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float64), (len(grounds), walker.n_state))
+    res = simulate.rollout_batch(
+        walker, policy, params, x0s, ground=stacked, seconds=seconds,
+        foot0=jnp.array([[g.start_x, 0.0] for g in grounds]),
+        goal_x=jnp.array([g.end_x for g in grounds]), options=opts, batch_ground=True)
+    outcomes = [walk_outcome(jax.tree_util.tree_map(lambda a, i=i: a[i], res), g.end_x)
+                for i, g in enumerate(grounds)]
+    counts = {name: outcomes.count(name) for name in sorted(set(outcomes))}
+    return {"success_rate": outcomes.count("success") / len(outcomes), "outcomes": counts,
+            "n": len(outcomes)}
