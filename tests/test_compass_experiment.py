@@ -1,5 +1,6 @@
 """The compass experiment end to end on a tiny configuration: files, resume, search."""
 
+import dataclasses
 import json
 import os
 
@@ -98,3 +99,28 @@ def test_adoption_only_ever_increases_the_value(quick_run):
                                    np.asarray(info["start_state"]), incline=-0.06, config=cfg,
                                    dt=5e-3)
     assert again == pytest.approx(res.value, abs=1e-9)
+
+
+def test_incline_offsets_average_the_value_over_inclines(quick_run):
+    out, _ = quick_run
+    stored = files.load_controller(os.path.join(out, "rings", "ring_start.npz"))
+    x0 = np.asarray(stored.metadata["info"]["start_state"])
+    base = compass.CompassConfig.quick().search
+    walker, reward = compass.CompassGait(), rewards.ProgressReward()
+    single = [random_search.evaluate(walker, reward, stored.params, x0, incline=phi,
+                                     config=base, dt=5e-3) for phi in (-0.07, -0.05)]
+    spread = dataclasses.replace(base, incline_offsets=(-0.02, 0.0))
+    both = random_search.evaluate(walker, reward, stored.params, x0, incline=-0.05,
+                                  config=spread, dt=5e-3)
+    assert single[0] != pytest.approx(single[1])
+    assert both == pytest.approx(np.mean(single), abs=1e-9)
+
+
+def test_ring_gains_stay_moderate_with_the_default_ridge(quick_run):
+    """The ridge keeps each PE's local policy near its action: no large cancelling gains."""
+    out, _ = quick_run
+    for name in ("ring_down_01", "ring_down_02", "ring_up_01"):
+        stored = files.load_controller(os.path.join(out, "rings", f"{name}.npz"))
+        gains = np.asarray(stored.params.gains)
+        assert stored.metadata["info"]["relocation_rel_rms"] < 0.05
+        assert np.abs(gains[:, 0, :]).max() < 20.0

@@ -68,7 +68,11 @@ class CompassConfig:
     down_iterations: int = 10
     up_step: float = 0.005
     up_iterations: int = 10
-    ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=5e-3)
+    #: ridge 1e-4: the gain regression keeps each PE's local policy (eq. 1) near the
+    #: action it stands for; with a vanishing ridge neighbouring PEs' gains grow large and
+    #: cancel each other, which a single ring hides but the union of rings (the composite)
+    #: does not (measured: 14% -> 55-65% composite success on the rough terrains)
+    ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=5e-3, ridge=1e-4)
     search: random_search.RandomSearchConfig = random_search.RandomSearchConfig()
     effort_weight: float = 0.01  #: of the reward r = v_hip_x - effort_weight u^2
     margin_span: tuple[float, float] = (-0.3, 0.1)
@@ -81,7 +85,7 @@ class CompassConfig:
         return CompassConfig(
             down_iterations=2, up_iterations=1,
             ring=ring_mod.RingOptions(dt=5e-3, n_pe=16, samples_per_pe=6, settle_strides=12,
-                                      settle_tol=1e-5),
+                                      settle_tol=1e-5, ridge=1e-4),
             search=random_search.RandomSearchConfig(horizon_steps=4, adoptions=2,
                                                     max_draws=12),
             margin_span=(-0.12, 0.0), margin_step=0.02,
@@ -338,7 +342,7 @@ def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
                                     title="composite manifold controller on rough terrain "
                                           f"(0 to {cfg.trials.extreme} rad), blind: "
                                           f"{walk.outcome}"))
-    out.append(animate.walk_gif(walk, r.path("rough_terrain.gif"), speedup=2.0))
+    out.append(animate.walk_gif(walk, r.path("rough_terrain.gif"), fps=10, speedup=3.0))
     passive = measured[0]["margins"]
     entries = [{"label": m["name"].replace("ring_", ""), "incline": m["incline"],
                 "lower": m["margins"]["lower"], "upper": m["margins"]["upper"]}

@@ -12,6 +12,11 @@ perturbed copies), of the rewards summed along ``horizon_steps`` steps, minus
 penalty on the change of the post-impact state from one step to the next, which is zero
 on a period-one gait and large on a period-doubled or chaotic one.
 
+With ``incline_offsets`` other than ``(0.0,)`` every start state is also walked on the
+training incline plus each offset (one batched rollout) and the value is the mean over
+all of them: gains that only suit the training incline score lower than gains with a
+wide margin of stability (Sec. III-C.1: "would reestablish a wide margin of stability").
+
 The batched variant draws ``batch`` candidates at once, evaluates them in one vmapped
 rollout and adopts the best if it beats the current value (``batch = 1`` is the paper's
 search exactly). All randomness comes from ``numpy.random.default_rng(seed)``.
@@ -45,6 +50,12 @@ class RandomSearchConfig:
     starts: int = 1  #: start states per evaluation: the ring's own, plus perturbed copies
     start_noise: float = 0.02  #: std of the start perturbations, in scaled state units
     seconds_per_step: float = 2.0  #: time bound per step of the horizon
+    #: the value is also averaged over these offsets of the incline (``(0.0,)``: the
+    #: training incline only, the paper's); e.g. ``(-0.01, 0.0, 0.01)`` rewards gains
+    #: that also walk on the neighbouring inclines (a wide margin of stability). Measured
+    #: on the compass experiment (seed 0, ridge 1e-4): (-0.01, 0, 0.01) made the composite
+    #: worse (0/20 rough terrains vs 11-13/20), so the default stays the paper's
+    incline_offsets: tuple[float, ...] = (0.0,)
 
 
 @dataclass(frozen=True)
@@ -67,22 +78,30 @@ def _start_states(x0, scale, config, seed=12345):
 
 
 def _values(walker, reward, params_batch, starts, incline, config, dt):
-    """Mean value over the start states of each controller in a batch of B controllers."""
+    """Mean value over the start states (and incline offsets) of each of B controllers."""
     b, k = params_batch.gains.shape[0], starts.shape[0]
+    offsets = tuple(config.incline_offsets) or (0.0,)
+    n_inc = len(offsets)
     opts = simulate.SimOptions(dt=dt, stop_after=config.horizon_steps,
                                max_impacts=config.horizon_steps, early_exit=True)
-    rep = jax.tree_util.tree_map(lambda a: jnp.repeat(a, k, axis=0), params_batch)
+    rep = jax.tree_util.tree_map(lambda a: jnp.repeat(a, k * n_inc, axis=0), params_batch)
+    x0 = jnp.tile(jnp.repeat(jnp.asarray(starts), n_inc, axis=0), (b, 1))
+    if n_inc == 1:
+        ground, batch_ground = terrain.slope(incline + offsets[0]), False
+    else:
+        ground = terrain.stack([terrain.slope(incline + off) for off in offsets] * (b * k))
+        batch_ground = True
     res = simulate.rollout_batch(
-        walker, manifold.action, rep, jnp.tile(jnp.asarray(starts), (b, 1)),
-        ground=terrain.slope(incline), seconds=config.horizon_steps * config.seconds_per_step,
-        options=opts, reward=reward, batch_params=True)
+        walker, manifold.action, rep, x0, ground=ground,
+        seconds=config.horizon_steps * config.seconds_per_step, options=opts, reward=reward,
+        batch_params=True, batch_ground=batch_ground)
     ok = (np.asarray(res.outcome) == base.RUNNING) & (
         np.asarray(res.n_impacts) >= config.horizon_steps)
     value = np.where(ok, np.asarray(res.value), np.asarray(res.value) - config.fall_penalty)
     if config.steadiness_weight:
         value = value - config.steadiness_weight * _unsteadiness(res, np.asarray(
             params_batch.scale[0]))
-    return value.reshape(b, k).mean(axis=1)
+    return value.reshape(b, k * n_inc).mean(axis=1)
 
 
 def _unsteadiness(res: simulate.Rollout, scale: np.ndarray) -> np.ndarray:

@@ -22,6 +22,10 @@ def walk_gif(result, path: str, *, fps: int = 20, speedup: float = 1.0,
     pts = np.asarray(jax.vmap(walker.link_points)(xs)) + feet[:, None, :]
     frames = np.unique(np.searchsorted(t, np.arange(0, t[-1], speedup / fps)))[:max_frames]
     ground = result.ground.to_arrays()
+    # the ground once on a fine grid (one JAX call), then NumPy per frame
+    grid_x = np.linspace(pts[..., 0].min() - 2 * window, pts[..., 0].max() + 2 * window,
+                         4000)
+    grid_y = np.asarray(terrain_mod.height(ground, grid_x))
     fig, ax = plt.subplots(figsize=(6, 3.2))
     line, = ax.plot([], [], "o-", color="tab:blue", lw=2.5, ms=4)
     gline, = ax.plot([], [], "k", lw=1)
@@ -31,7 +35,7 @@ def walk_gif(result, path: str, *, fps: int = 20, speedup: float = 1.0,
     def draw(k):
         cx = pts[k, :, 0].mean()
         gx = np.linspace(cx - window, cx + window, 200)
-        gy = np.asarray(terrain_mod.height(ground, gx))
+        gy = np.interp(gx, grid_x, grid_y)
         gline.set_data(gx, gy)
         line.set_data(pts[k, :, 0], pts[k, :, 1])
         ax.set_xlim(cx - window, cx + window)
