@@ -54,6 +54,8 @@ _HERMITE_ITERS = 6
 _REFINE_ITERS = 2
 #: integration steps per inner loop (at most one impact is resolved per inner loop)
 _CHUNK = 16
+#: recorded states whose actions are evaluated together (memory bound of ``record``)
+_RECORD_BATCH = 256
 #: shortest stride (s) the loop bounds are sized for; shorter strides end in ``too_slow``
 _MIN_STRIDE = 0.1
 
@@ -367,7 +369,9 @@ def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, opti
     dense_out = None
     if options.record:
         t, xs, feet = (a.reshape((-1,) + a.shape[2:]) for a in dense)
-        u = jax.vmap(lambda x: policy(params, x))(xs)
+        # in batches: a vmap over every recorded state would hold (states x PEs x n)
+        # intermediates of a manifold policy at once (gigabytes for a long walk)
+        u = lax.map(lambda x: policy(params, x), xs, batch_size=_RECORD_BATCH)
         dense_out = Dense(jnp.concatenate([jnp.zeros(1), t]), jnp.concatenate([x0[None], xs]),
                           jnp.concatenate([foot0[None], feet]),
                           jnp.concatenate([policy(params, x0)[None], u]))
