@@ -222,8 +222,10 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
         from manifold_control.experiments import rabbit
 
         config = rabbit.RabbitConfig.quick() if args.quick else rabbit.RabbitConfig()
-        summary = rabbit.run(args.out, dataclasses.replace(config, seed=args.seed),
-                             progress=not args.quiet)
+        config = dataclasses.replace(config, seed=args.seed)
+        if args.eta_fraction is not None:
+            config = dataclasses.replace(config, eta_fraction=args.eta_fraction)
+        summary = rabbit.run(args.out, config, progress=not args.quiet)
     data = {"out": args.out, **summary}
     _emit(args, data, lambda d: (
         f"{args.experiment} experiment written to {d['out']}: rings cover inclines "
@@ -334,6 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--batch", type=_positive_int, default=0,
                    help="candidates per round of the random search (default 1: the paper's)")
+    p.add_argument("--eta-fraction", type=_positive, default=None,
+                   help="RABBIT: gradient step as a fraction of |G| (default 0.001, the paper's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")

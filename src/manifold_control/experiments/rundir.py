@@ -113,14 +113,17 @@ class RunDir:
 
 
 def measure(walker, policy: simulate.Policy, params: Any, x0: Any, *, incline: float,
-            span: tuple[float, float], step: float, dt: float) -> dict:
+            span: tuple[float, float], step: float, dt: float, refine_rounds: int = 2,
+            refine_points: int = 7, floquet: bool = True) -> dict:
     """The paper's 10 s stability margins around ``incline`` and the controller's gait on
     ``incline``: Floquet multipliers, period, step length and the criterion
     ``cost = (1/step length) int u.u dt`` over one stride from the fixed point (the HZD
-    papers' J; JSON-able)."""
+    papers' J; JSON-able). ``floquet=False`` measures the margins only."""
     opts = simulate.SimOptions(dt=dt)
     m = margins.margins(walker, policy, params, x0, center=incline, span=span, step=step,
-                        options=opts)
+                        refine_rounds=refine_rounds, refine_points=refine_points, options=opts)
+    if not floquet:
+        return {"incline": incline, "margins": m.to_json()}
     try:
         cyc = limit_cycle.fixed_point(walker, policy, params, x0,
                                       ground=terrain_mod.slope(incline), options=opts)

@@ -1,0 +1,109 @@
+"""The RABBIT experiment end to end on a tiny configuration: files, resume, gradient steps."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from manifold_control.control import files
+from manifold_control.experiments import rabbit
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("run") / "rabbit")
+    summary = rabbit.run(out, rabbit.RabbitConfig.quick(), progress=False)
+    return out, summary
+
+
+def test_quick_run_writes_every_file(quick_run):
+    out, summary = quick_run
+    for name in ("config.json", "composite.npz", "summary.json", "trials.json", "log.txt",
+                 "fig3_rough_terrain.png", "fig4_margins.png", "fig5_manifolds.png",
+                 "rough_success.png", "rough_terrain.gif", "rough_terrain.json"):
+        assert os.path.getsize(os.path.join(out, name)) > 0, name
+    assert sorted(os.listdir(os.path.join(out, "rings"))) == [
+        "iter_00.npz", "iter_01.npz", "iter_02.npz"]
+    assert sorted(os.listdir(os.path.join(out, "measurements"))) == [
+        "composite.json", "hzd.json", "iter_00.json", "iter_01.json", "iter_02.json"]
+    comp = files.load_controller(os.path.join(out, "composite.npz"), walker="rabbit")
+    assert comp.kind == "composite" and len(comp.rings) == 2
+    assert comp.params.centers.shape == (2 * 40, 10)
+    on_disk = json.load(open(os.path.join(out, "summary.json")))
+    assert on_disk["composite"]["rings"] == summary["composite"]["rings"]
+    assert set(on_disk["rough_terrain_stats"]) == {"composite", "hzd", "iter_00", "iter_01",
+                                                   "iter_02"}
+    for phase in ("initial_ring", "shaping", "measure", "rough_terrain", "figures", "total"):
+        assert on_disk["wall_s"][phase] > 0
+
+
+def test_initial_ring_approximates_the_hzd_controller(quick_run):
+    _, summary = quick_run
+    ring0 = summary["initial_ring"]
+    assert ring0["n_pe"] == 40
+    assert ring0["mean_spacing"] == pytest.approx(0.3, rel=0.05)
+    # a coarse 40-PE ring still walks on its own incline, at a cost near the HZD's
+    assert ring0["margins"]["lower"] is not None
+    assert 0.5 < ring0["cost_ratio_to_hzd"] < 2.0
+    assert summary["hzd"]["multipliers"][0] < 1.0
+
+
+def test_every_gradient_step_increases_the_value(quick_run):
+    _, summary = quick_run
+    steps = summary["iterations"][1:]
+    assert [it["iteration"] for it in steps] == [1, 2]
+    for it in steps:
+        # the probe: central differences of V along the step's direction (the unit
+        # gradient) are positive and equal |grad|
+        assert it["fd_slope"] > 0
+        assert it["fd_slope"] == pytest.approx(it["grad_norm"], rel=1e-3)
+        assert it["value_after_step"] > it["value"]
+        # the step is 0.1% of |G|
+        assert it["step_norm"] == pytest.approx(1e-3 * it["gain_norm"], rel=1e-9)
+        assert it["incline"] == pytest.approx(0.003 * it["iteration"])
+    assert summary["every_step_increased_value"]
+    assert summary["shaping_stopped"] is None
+
+
+def test_a_resumed_run_reaches_the_same_result(quick_run, tmp_path):
+    out, summary = quick_run
+    partial = str(tmp_path / "rabbit")
+    shutil.copytree(out, partial)
+    # an interruption after iteration 1: iteration 2 and everything after it are lost
+    for rel in ("rings/iter_02.npz", "measurements/iter_02.json", "measurements/composite.json",
+                "composite.npz", "trials.json", "summary.json"):
+        os.remove(os.path.join(partial, rel))
+    again = rabbit.run(partial, rabbit.RabbitConfig.quick(), progress=False)
+    for a, b in zip(summary["iterations"], again["iterations"], strict=True):
+        for key in ("value", "value_after_step", "grad_norm", "relocation_rel_rms"):
+            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), key
+        assert a["margins"] == b["margins"]
+    assert again["composite"]["rings"] == summary["composite"]["rings"]
+    assert again["rough_terrain_stats"] == summary["rough_terrain_stats"]
+
+
+def test_composite_choice_covers_the_terrain_range():
+    def m(name, it, lo, hi):
+        return {"name": name, "iteration": it, "margins": {"lower": lo, "upper": hi}}
+
+    measured = [m("iter_00", 0, -0.2, 0.0), m("iter_01", 1, -0.1, 0.05),
+                m("iter_02", 2, 0.0, 0.1), m("iter_03", 3, 0.05, 0.2),
+                m("iter_04", 4, None, None)]
+    # [-0.05, 0.15]: iter_00 + iter_03 leave (0, 0.05) open; iter_01 or iter_02 fills it
+    assert rabbit.choose_composite(measured, -0.05, 0.15, 2) == ["iter_01", "iter_03"]
+    assert rabbit.choose_composite(measured, -0.05, 0.15, 3) == ["iter_00", "iter_02",
+                                                                   "iter_03"]
+    assert rabbit.choose_composite([measured[-1]], -0.05, 0.15, 3) == []
+
+
+def test_reproduce_rabbit_refuses_a_directory_of_another_run(quick_run):
+    out, _ = quick_run
+    proc = subprocess.run([sys.executable, "-m", "manifold_control.cli", "reproduce", "rabbit",
+                           "--out", out, "--seed", "1", "--quiet"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    assert "different configuration" in proc.stderr
+    assert "Traceback" not in proc.stderr
