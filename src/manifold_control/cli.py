@@ -225,6 +225,8 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
         config = dataclasses.replace(config, seed=args.seed)
         if args.eta_fraction is not None:
             config = dataclasses.replace(config, eta_fraction=args.eta_fraction)
+        if args.u_max is not None:
+            config = dataclasses.replace(config, u_max=args.u_max)
         summary = rabbit.run(args.out, config, progress=not args.quiet)
     data = {"out": args.out, **summary}
     _emit(args, data, lambda d: (
@@ -338,6 +340,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="candidates per round of the random search (default 1: the paper's)")
     p.add_argument("--eta-fraction", type=_positive, default=None,
                    help="RABBIT: gradient step as a fraction of |G| (default 0.001, the paper's)")
+    p.add_argument("--u-max", type=_positive, default=None,
+                   help="RABBIT: u_max of the reward, eq. 8 (default 120, the paper's)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")
