@@ -124,3 +124,16 @@ def test_ring_gains_stay_moderate_with_the_default_ridge(quick_run):
         gains = np.asarray(stored.params.gains)
         assert stored.metadata["info"]["relocation_rel_rms"] < 0.05
         assert np.abs(gains[:, 0, :]).max() < 20.0
+
+
+def test_steadiness_from_skips_the_first_steps():
+    """The steadiness penalty sums the post-impact jumps from step ``steadiness_from`` on."""
+    from types import SimpleNamespace
+
+    x0 = np.zeros((1, 2))
+    posts = np.array([[[1.0, 0.0], [1.0, 2.0], [1.0, 2.0], [np.nan, np.nan]]])
+    res = SimpleNamespace(x0=x0, impacts=SimpleNamespace(x_post=posts))
+    scale = np.array([1.0, 0.5])
+    assert random_search._unsteadiness(res, scale) == pytest.approx(1.0 + 1.0)
+    assert random_search._unsteadiness(res, scale, 1) == pytest.approx(1.0)
+    assert random_search._unsteadiness(res, scale, 2) == pytest.approx(0.0)

@@ -143,3 +143,16 @@ def test_mean_spacing_option_rescales_m(compass, passive_ring):
 def test_unknown_fit_method_is_refused():
     with pytest.raises(ValueError, match="ring fit must be one of"):
         ring_mod.RingOptions(fit="magic")
+
+
+def test_relocation_can_refuse_a_period_doubled_gait(compass, passive_ring):
+    # the passive gait period-doubles below about -0.077: on -0.08 successive post-impact
+    # states still alternate after 30 strides
+    zero = passive_ring.params.gains
+    strict = dataclasses.replace(OPTS, max_convergence=1e-3)
+    with pytest.raises(ring_mod.RingError, match="not period-one"):
+        ring_mod.relocate(compass, passive_ring, zero, incline=-0.08, options=strict)
+    loose = ring_mod.relocate(compass, passive_ring, zero, incline=-0.08, options=OPTS)
+    assert loose.report["cycle_convergence"] > 1e-2
+    settled = ring_mod.relocate(compass, passive_ring, zero, incline=PHI, options=strict)
+    assert settled.report["cycle_convergence"] <= 1e-3

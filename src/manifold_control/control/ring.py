@@ -57,6 +57,11 @@ class RingOptions:
     #: keeps the default (every state dimension spans 1 on the cycle). Only the ratio of
     #: spacing to the sampling width matters: sigma follows the 40% rule either way.
     mean_spacing: float | None = None
+    #: relocation refuses (:class:`RingError`) a gait whose successive post-impact states
+    #: still differ by more than this (max norm) when the cycle is recorded: a
+    #: period-doubled or chaotic gait, whose one recorded stride is not its cycle;
+    #: ``None``: accept any gait that keeps walking
+    max_convergence: float | None = None
 
     def __post_init__(self) -> None:
         if self.fit not in FITS:
@@ -268,6 +273,10 @@ def relocate(walker: base.Walker, ring: Ring, gains: Any, *, incline: float,
     opts = dataclasses.replace(options, n_pe=int(ring.params.centers.shape[0]))
     cycle = record_cycle(walker, manifold.action, new_params, ring.start_state,
                          incline=incline, options=opts)
+    if options.max_convergence is not None and not cycle.convergence <= options.max_convergence:
+        raise RingError(f"the gait on incline {incline} is not period-one: successive "
+                        f"post-impact states differ by {cycle.convergence:.2g} "
+                        f"> {options.max_convergence:g}")
     return _fit(walker, manifold.action, new_params, cycle, np.asarray(ring.params.scale),
                 float(ring.params.sigma), opts, np.random.default_rng(seed),
                 ring.iteration + 1 if iteration is None else iteration, incline, "relocation")

@@ -62,7 +62,10 @@ class CompassConfig:
     """Every parameter of the compass experiment, with the paper's values as defaults."""
 
     seed: int = 0
-    dt: float = 5e-3  #: RK4 step of every simulation of the run (period error ~1e-9 s)
+    #: RK4 step of every simulation of the run. Passive cycle at -0.05 against dt = 2.5 ms:
+    #: period error 2e-8 s, step length 3e-10 m, multipliers 6e-9 (5 ms: 1e-9 s), at half
+    #: the cost of every phase
+    dt: float = 1e-2
     start_incline: float = -0.05
     down_step: float = -0.01
     down_iterations: int = 10
@@ -72,23 +75,28 @@ class CompassConfig:
     #: action it stands for; with a vanishing ridge neighbouring PEs' gains grow large and
     #: cancel each other, which a single ring hides but the union of rings (the composite)
     #: does not (measured: 14% -> 55-65% composite success on the rough terrains)
-    ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=5e-3, ridge=1e-4)
+    ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
     search: random_search.RandomSearchConfig = random_search.RandomSearchConfig()
     effort_weight: float = 0.01  #: of the reward r = v_hip_x - effort_weight u^2
     margin_span: tuple[float, float] = (-0.3, 0.1)
     margin_step: float = 0.01
+    #: the margin grid is also clipped to the training incline +- this (measured margins
+    #: reach at most 0.04 from it; an end of the window that passes is reported as the
+    #: margin, with ``lower_fail``/``upper_fail`` None); ``None``: the whole span
+    margin_window: float | None = 0.1
+    margin_refine_points: int = 3  #: inclines per bisection round (2 rounds per end)
     trials: TrialConfig = TrialConfig()
 
     @staticmethod
     def quick() -> CompassConfig:
         """A small run for tests and demos (a couple of iterations, few PEs)."""
         return CompassConfig(
-            down_iterations=2, up_iterations=1,
+            dt=5e-3, down_iterations=2, up_iterations=1,
             ring=ring_mod.RingOptions(dt=5e-3, n_pe=16, samples_per_pe=6, settle_strides=12,
                                       settle_tol=1e-5, ridge=1e-4),
             search=random_search.RandomSearchConfig(horizon_steps=4, adoptions=2,
                                                     max_draws=12),
-            margin_span=(-0.12, 0.0), margin_step=0.02,
+            margin_span=(-0.12, 0.0), margin_step=0.02, margin_refine_points=7,
             trials=TrialConfig(terrains=3, extreme=-0.06))
 
 
@@ -198,8 +206,13 @@ def _measure(run: _Run, name: str, ring: ring_mod.Ring) -> dict:
     cfg = run.config
     opts = simulate.SimOptions(dt=cfg.dt)
     policy, params = _policy(ring)
+    span = cfg.margin_span
+    if cfg.margin_window is not None:
+        span = (max(span[0], ring.incline - cfg.margin_window),
+                min(span[1], ring.incline + cfg.margin_window))
     m = margins.margins(run.walker, policy, params, ring.start_state, center=ring.incline,
-                        span=cfg.margin_span, step=cfg.margin_step, options=opts)
+                        span=span, step=cfg.margin_step, refine_points=cfg.margin_refine_points,
+                        options=opts)
     try:
         cyc = limit_cycle.fixed_point(run.walker, policy, params, ring.start_state,
                                       ground=terrain_mod.slope(ring.incline), options=opts)

@@ -47,6 +47,11 @@ class RandomSearchConfig:
     batch: int = 1  #: candidates evaluated together (1 = the paper's sequential search)
     fall_penalty: float = 10.0  #: subtracted from the value of a walk that fails
     steadiness_weight: float = 20.0  #: per-step penalty on |M (x+_k - x+_(k-1))|^2
+    #: the steadiness penalty skips the first ``steadiness_from`` jumps (0: every step, the
+    #: transient from the start state included). Measured on the compass experiment (seed
+    #: 0, 5 ms): 10 (only period-2 or chaotic gaits charged) gave a composite of 1/20 rough
+    #: terrains vs 11/20, so the default charges every step
+    steadiness_from: int = 0
     starts: int = 1  #: start states per evaluation: the ring's own, plus perturbed copies
     start_noise: float = 0.02  #: std of the start perturbations, in scaled state units
     seconds_per_step: float = 2.0  #: time bound per step of the horizon
@@ -99,16 +104,17 @@ def _values(walker, reward, params_batch, starts, incline, config, dt):
         np.asarray(res.n_impacts) >= config.horizon_steps)
     value = np.where(ok, np.asarray(res.value), np.asarray(res.value) - config.fall_penalty)
     if config.steadiness_weight:
-        value = value - config.steadiness_weight * _unsteadiness(res, np.asarray(
-            params_batch.scale[0]))
+        value = value - config.steadiness_weight * _unsteadiness(
+            res, np.asarray(params_batch.scale[0]), config.steadiness_from)
     return value.reshape(b, k * n_inc).mean(axis=1)
 
 
-def _unsteadiness(res: simulate.Rollout, scale: np.ndarray) -> np.ndarray:
-    """Sum over steps of |M (x+_k - x+_(k-1))|^2: zero on a period-one gait."""
+def _unsteadiness(res: simulate.Rollout, scale: np.ndarray, skip: int = 0) -> np.ndarray:
+    """Sum over steps k > skip of |M (x+_k - x+_(k-1))|^2 (x+_0 the start state): zero on
+    a period-one gait."""
     posts = np.concatenate([np.asarray(res.x0)[:, None], np.asarray(res.impacts.x_post)], axis=1)
     jumps = np.sum((np.diff(posts, axis=1) * scale) ** 2, axis=2)
-    return np.nansum(jumps, axis=1)
+    return np.nansum(jumps[:, skip:], axis=1)
 
 
 def evaluate(walker: base.Walker, reward, params: manifold.ManifoldParams, x0, *,
