@@ -74,7 +74,8 @@ class CompassConfig:
     #: ridge 1e-4: the gain regression keeps each PE's local policy (eq. 1) near the
     #: action it stands for; with a vanishing ridge neighbouring PEs' gains grow large and
     #: cancel each other, which a single ring hides but the union of rings (the composite)
-    #: does not (measured: 14% -> 55-65% composite success on the rough terrains)
+    #: does not (measured at dt 5 ms: 14% -> 55% composite success on the first 20 rough
+    #: terrains; the default run at 10 ms, another realization of the search: 22% of 50)
     ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
     search: random_search.RandomSearchConfig = random_search.RandomSearchConfig()
     effort_weight: float = 0.01  #: of the reward r = v_hip_x - effort_weight u^2
