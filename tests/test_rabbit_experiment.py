@@ -79,7 +79,10 @@ def test_a_resumed_run_reaches_the_same_result(quick_run, tmp_path):
     again = rabbit.run(partial, rabbit.RabbitConfig.quick(), progress=False)
     for a, b in zip(summary["iterations"], again["iterations"], strict=True):
         for key in ("value", "value_after_step", "grad_norm", "relocation_rel_rms"):
-            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), key
+            if a[key] is None:  # the initial ring took no gradient step
+                assert b[key] is None, key
+            else:
+                assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), key
         assert a["margins"] == b["margins"]
     assert again["composite"]["rings"] == summary["composite"]["rings"]
     assert again["rough_terrain_stats"] == summary["rough_terrain_stats"]
