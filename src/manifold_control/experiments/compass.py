@@ -22,24 +22,18 @@ per-iteration seeds, so it reaches the same result as an uninterrupted run.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
-from tqdm import tqdm
 
 from manifold_control import simulate
 from manifold_control import terrain as terrain_mod
-from manifold_control.analysis import limit_cycle, margins
 from manifold_control.control import files, manifold
 from manifold_control.control import ring as ring_mod
-from manifold_control.errors import InputError
 from manifold_control.experiments import config as config_mod
-from manifold_control.experiments import walking
+from manifold_control.experiments import rundir, walking
 from manifold_control.learning import random_search, rewards, shaping
 from manifold_control.walkers.compass_gait import CompassGait
 
@@ -105,58 +99,13 @@ def _ring_name(branch: str, k: int) -> str:
     return "ring_start" if k == 0 else f"ring_{branch}_{k:02d}"
 
 
-class _Run:
-    """The state of one run directory: paths, log, timings."""
+class _Run(rundir.RunDir):
+    """The compass run directory (:class:`rundir.RunDir`) with its walker and search."""
 
     def __init__(self, out: str, config: CompassConfig, progress: bool):
-        self.out, self.config, self.progress = out, config, progress
+        super().__init__(out, config, "compass", progress)
         self.walker = CompassGait()
         self.reward = rewards.ProgressReward(config.effort_weight)
-        self.phase_s: dict[str, float] = {}
-        os.makedirs(os.path.join(out, "rings"), exist_ok=True)
-        os.makedirs(os.path.join(out, "measurements"), exist_ok=True)
-        self._check_config()
-
-    # --- bookkeeping --------------------------------------------------------------------
-    def path(self, *parts: str) -> str:
-        return os.path.join(self.out, *parts)
-
-    def log(self, message: str) -> None:
-        with open(self.path("log.txt"), "a", encoding="utf-8") as fh:
-            fh.write(f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}\n")
-
-    def bar(self, total: int, desc: str):
-        return tqdm(total=total, desc=desc, disable=not self.progress, leave=False)
-
-    def _check_config(self) -> None:
-        path = self.path("config.json")
-        data = config_mod.to_dict(self.config)
-        if os.path.exists(path):
-            if config_mod.load_json(path) != data:
-                raise InputError(f"{self.out} holds a run with a different configuration; "
-                                 "use another --out or the same options")
-            return
-        terrain_mod.write_json_atomic(path, data)
-
-    # --- rings ----------------------------------------------------------------------------
-    def save_ring(self, name: str, ring: ring_mod.Ring, branch: str) -> None:
-        files.save_controller(
-            self.path("rings", f"{name}.npz"), ring.params, walker="compass", kind="ring",
-            rings=[{"ring_id": 0, "incline": ring.incline, "iteration": ring.iteration,
-                    "branch": branch, "name": name}],
-            info=ring.info())
-        self.log(f"ring {name}: incline {ring.incline:+.4f} " + json.dumps(ring.report))
-
-    def load_ring(self, name: str) -> ring_mod.Ring | None:
-        path = self.path("rings", f"{name}.npz")
-        if not os.path.exists(path):
-            return None
-        stored = files.load_controller(path, walker="compass")
-        info = stored.metadata["info"]
-        report = {k: v for k, v in info.items()
-                  if k not in ("incline", "iteration", "start_state")}
-        return ring_mod.Ring(stored.params, float(info["incline"]), int(info["iteration"]),
-                             np.asarray(info["start_state"]), None, report)
 
     def improve(self, branch_id: int):
         cfg = self.config
@@ -172,17 +121,6 @@ class _Run:
         return fn
 
 
-def _timed(run: _Run, phase: str):
-    class _T:
-        def __enter__(self):
-            self.t = time.perf_counter()
-
-        def __exit__(self, *exc):
-            run.phase_s[phase] = run.phase_s.get(phase, 0.0) + time.perf_counter() - self.t
-
-    return _T()
-
-
 def _shape_branch(run: _Run, start: ring_mod.Ring, branch: str, branch_id: int, step: float,
                   iterations: int) -> tuple[list[tuple[str, ring_mod.Ring]], str | None]:
     cfg = run.config
@@ -191,7 +129,7 @@ def _shape_branch(run: _Run, start: ring_mod.Ring, branch: str, branch_id: int, 
         result = shaping.shape(
             run.walker, start, inclines, run.improve(branch_id), options=cfg.ring,
             load=lambda k: run.load_ring(_ring_name(branch, k)),
-            save=lambda k, r: run.save_ring(_ring_name(branch, k), r, branch),
+            save=lambda k, r: run.save_ring(_ring_name(branch, k), r, branch=branch),
             progress=bar)
     if result.stopped:
         run.log(f"branch {branch} stopped: {result.stopped}")
@@ -200,31 +138,18 @@ def _shape_branch(run: _Run, start: ring_mod.Ring, branch: str, branch_id: int, 
 
 
 def _measure(run: _Run, name: str, ring: ring_mod.Ring) -> dict:
-    """Margins (10 s test) and Floquet multipliers of a ring on its own incline."""
-    path = run.path("measurements", f"{name}.json")
-    if os.path.exists(path):
-        return config_mod.load_json(path)
+    """Margins (10 s test), Floquet multipliers and J of a ring on its own incline."""
     cfg = run.config
-    opts = simulate.SimOptions(dt=cfg.dt)
-    policy, params = _policy(ring)
     span = cfg.margin_span
     if cfg.margin_window is not None:
         span = (max(span[0], ring.incline - cfg.margin_window),
                 min(span[1], ring.incline + cfg.margin_window))
-    m = margins.margins(run.walker, policy, params, ring.start_state, center=ring.incline,
-                        span=span, step=cfg.margin_step, refine_points=cfg.margin_refine_points,
-                        options=opts)
-    try:
-        cyc = limit_cycle.fixed_point(run.walker, policy, params, ring.start_state,
-                                      ground=terrain_mod.slope(ring.incline), options=opts)
-        floquet = {"multipliers": [float(abs(v)) for v in cyc.multipliers],
-                   "stable": cyc.stable, "period": cyc.period, "step_length": cyc.step_length}
-    except limit_cycle.NoLimitCycle as exc:
-        floquet = {"multipliers": None, "stable": False, "note": str(exc)}
-    data = {"name": name, "incline": ring.incline, "iteration": ring.iteration,
-            "margins": m.to_json(), **floquet}
-    terrain_mod.write_json_atomic(path, data)
-    return data
+    policy, params = _policy(ring)
+    return run.cached_json(os.path.join("measurements", f"{name}.json"), lambda: {
+        "name": name, "iteration": ring.iteration,
+        **rundir.measure(run.walker, policy, params, ring.start_state, incline=ring.incline,
+                         span=span, step=cfg.margin_step, dt=cfg.dt,
+                         refine_points=cfg.margin_refine_points)})
 
 
 def _policy(ring: ring_mod.Ring):
@@ -237,7 +162,7 @@ def _passive_ring(run: _Run) -> ring_mod.Ring:
         ring = ring_mod.build_ring(run.walker, simulate.ZeroPolicy(1), None,
                                    run.walker.default_state(), incline=run.config.start_incline,
                                    options=run.config.ring, seed=run.config.seed)
-        run.save_ring("ring_start", ring, "start")
+        run.save_ring("ring_start", ring, branch="start")
     return ring
 
 
@@ -246,22 +171,6 @@ def _trial_terrains(cfg: CompassConfig) -> list[terrain_mod.TileTerrain]:
     return [terrain_mod.rough(t.first_seed + i, extreme=t.extreme, step=t.step,
                               length_range=(t.min_length, t.max_length))
             for i in range(t.terrains)]
-
-
-def _walk_many(run: _Run, policy, params, x0, grounds: list[terrain_mod.TileTerrain]) -> dict:
-    cfg = run.config
-    stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
-    seconds = max(walking.default_seconds(g) for g in grounds)
-    opts = simulate.SimOptions(dt=cfg.dt, max_impacts=2, early_exit=True)
-    res = simulate.rollout_batch(
-        run.walker, policy, params, jnp.broadcast_to(jnp.asarray(x0), (len(grounds), 4)),
-        ground=stacked, seconds=seconds, foot0=jnp.array([[g.start_x, 0.0] for g in grounds]),
-        goal_x=jnp.array([g.end_x for g in grounds]), options=opts, batch_ground=True)
-    outcomes = [walking.walk_outcome(jax.tree_util.tree_map(lambda a, i=i: a[i], res), g.end_x)
-                for i, g in enumerate(grounds)]
-    counts = {name: outcomes.count(name) for name in sorted(set(outcomes))}
-    return {"success_rate": outcomes.count("success") / len(outcomes), "outcomes": counts,
-            "n": len(outcomes)}
 
 
 def _nearest_start(rings: list[tuple[str, ring_mod.Ring]], incline: float) -> np.ndarray:
@@ -273,20 +182,20 @@ def run(out: str, config: CompassConfig = CompassConfig(), *, progress: bool = T
     t_start = time.perf_counter()
     r = _Run(out, config, progress)
     r.log("run started")
-    with _timed(r, "initial_ring"):
+    with r.timed("initial_ring"):
         start = _passive_ring(r)
-    with _timed(r, "shaping"):
+    with r.timed("shaping"):
         down, down_stop = _shape_branch(r, start, "down", 1, config.down_step,
                                         config.down_iterations)
         up, up_stop = _shape_branch(r, start, "up", 2, config.up_step, config.up_iterations)
     rings = [("ring_start", start)] + down + up
-    with _timed(r, "measure"):
+    with r.timed("measure"):
         with r.bar(len(rings), "margins and Floquet") as bar:
             measured = []
             for name, ring in rings:
                 measured.append(_measure(r, name, ring))
                 bar.update(1)
-    with _timed(r, "composite"):
+    with r.timed("composite"):
         stored = [files.load_controller(r.path("rings", f"{name}.npz")) for name, _ in rings]
         comp = files.compose(stored)
         comp_start = _nearest_start(rings, 0.0)
@@ -299,9 +208,9 @@ def run(out: str, config: CompassConfig = CompassConfig(), *, progress: bool = T
         comp_ring = ring_mod.Ring(comp.params, config.start_incline, 0,
                                   _nearest_start(rings, config.start_incline))
         comp_measure = _measure(r, "composite", comp_ring)
-    with _timed(r, "rough_terrain"):
+    with r.timed("rough_terrain"):
         trials, walk = _trials(r, rings, comp, comp_start)
-    with _timed(r, "figures"):
+    with r.timed("figures"):
         figures_written = _figures(r, rings, measured, comp, comp_start, walk)
     summary = _summary(r, rings, measured, comp, comp_measure, trials, figures_written,
                        {"down": down_stop, "up": up_stop}, time.perf_counter() - t_start)
@@ -326,14 +235,16 @@ def _trials(r: _Run, rings, comp, comp_start) -> tuple[dict, walking.WalkResult 
                         dt=cfg.dt, name="composite")
     stats = {}
     with r.bar(len(rings) + 2, "rough-terrain trials") as bar:
-        stats["composite"] = _walk_many(r, manifold.action, comp.params, comp_start, grounds)
+        stats["composite"] = walking.walk_many(r.walker, manifold.action, comp.params,
+                                               comp_start, grounds, dt=cfg.dt)
         bar.update(1)
         passive = rings[0][1]
-        stats["passive"] = _walk_many(r, simulate.ZeroPolicy(1), None, passive.start_state,
-                                      grounds)
+        stats["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
+                                             passive.start_state, grounds, dt=cfg.dt)
         bar.update(1)
         for name, ring in rings:
-            stats[name] = _walk_many(r, manifold.action, ring.params, ring.start_state, grounds)
+            stats[name] = walking.walk_many(r.walker, manifold.action, ring.params,
+                                            ring.start_state, grounds, dt=cfg.dt)
             bar.update(1)
     data = {"showcase": {"seed": cfg.trials.showcase_seed, **walk.summary()},
             "terrains": {"n": len(grounds), "first_seed": cfg.trials.first_seed,

@@ -6,6 +6,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -128,8 +129,6 @@ def walk_many(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any
     Returns ``{"success_rate", "outcomes": {name: count}, "n"}``; a walk succeeds when
     its stance foot reaches the end of its terrain within :func:`default_seconds`.
     """
-    import jax
-
     stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
     seconds = max(default_seconds(g) for g in grounds)
     opts = simulate.SimOptions(dt=dt, max_impacts=2, early_exit=True)
