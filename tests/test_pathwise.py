@@ -1,8 +1,8 @@
 """Pathwise policy gradients through impacts (learning/pathwise.py, eqs. 4-7).
 
 On a compass-gait ring over 4 heel strikes on tiled ground (so the guard depends on the
-stance foot's position too): the reverse-mode gradient against central finite
-differences, the paper's forward sensitivities against reverse mode, and the event-time
+stance foot's position too): the reverse-mode gradient against (Richardson-extrapolated)
+finite differences, the paper's forward sensitivities against reverse mode, and the event-time
 terms shown to matter -- the state's saltation jump and the value's (r- - r+) tau_G,
 with a reward that jumps at every heel strike. The RABBIT checks are slow (minutes of
 compilation); they run with ``MANIFOLD_CONTROL_SLOW=1``.
@@ -56,23 +56,6 @@ def _directional_errors(dirs, fd, grad):
     return np.abs(ad - fd) / np.abs(fd)
 
 
-def _central_differences(p, dirs, h):
-    gains = np.asarray(p.params.gains)
-    x0 = jnp.asarray(p.x0)
-
-    def roll(g):
-        return simulate.rollout(p.walker, manifold.action, p.params._replace(gains=jnp.asarray(g)),
-                                x0, ground=p.ground, seconds=p.seconds,
-                                options=simulate.SimOptions(dt=p.dt), reward=p.reward)
-
-    fd, impacts = [], set()
-    for d in dirs:
-        plus, minus = roll(gains + h * d), roll(gains - h * d)
-        impacts |= {int(plus.n_impacts), int(minus.n_impacts)}
-        fd.append((float(plus.value) - float(minus.value)) / (2 * h))
-    return np.array(fd), impacts
-
-
 def _check(p):
     """Everything the tests assert, computed once per problem."""
     kw = dict(ground=p.ground, seconds=p.seconds, dt=p.dt)
@@ -87,11 +70,10 @@ def _check(p):
         for terms, vel in [("full", "step"), ("full", "field"), ("none", "step"),
                            ("no_value_jump", "step")]
     }
-    rng = np.random.default_rng(0)
     gains = np.asarray(p.params.gains)
-    dirs = rng.standard_normal((DIRECTIONS,) + gains.shape)
-    dirs /= np.linalg.norm(dirs.reshape(DIRECTIONS, -1), axis=1)[:, None, None, None]
-    fd, impacts = _central_differences(p, dirs, p.fd_step * max(np.linalg.norm(gains), 1.0))
+    dirs = pathwise.random_directions(gains.shape, DIRECTIONS, seed=0)
+    fd, impacts = pathwise.finite_differences(p, dirs,
+                                              p.fd_step * max(np.linalg.norm(gains), 1.0))
     return dict(base=base, v_rev=v_rev, g_rev=g_rev, fwd=fwd, dirs=dirs, fd=fd,
                 fd_impacts=impacts)
 
@@ -119,7 +101,7 @@ def test_rollout_crosses_impacts_and_forward_integrator_matches_simulator(compas
     np.testing.assert_allclose(fwd.foot, base.foot, atol=1e-12)
 
 
-def test_reverse_gradient_matches_central_differences(compass):
+def test_reverse_gradient_matches_finite_differences(compass):
     err = _directional_errors(compass["dirs"], compass["fd"], compass["g_rev"])
     assert err.size == DIRECTIONS
     assert np.max(err) < 1e-5, err
@@ -218,7 +200,7 @@ def test_rabbit_gradients(rabbit):
     assert simulate.outcome_name(r["base"].outcome) == "success"
     assert int(r["base"].n_impacts) >= 3 and r["fd_impacts"] == {int(r["base"].n_impacts)}
     fwd = r["fwd"][("full", "step")].grad
-    # the differences of this sharply nonlinear value resolve ~1e-5 at best (fd_step)
+    # Richardson-extrapolated differences of this sharply nonlinear value resolve ~2e-6
     assert np.max(_directional_errors(r["dirs"], r["fd"], fwd)) < p.fd_tolerance
     assert np.max(_directional_errors(r["dirs"], r["fd"], r["g_rev"])) < p.fd_tolerance
     assert _rel(fwd, r["g_rev"]) < 1e-8

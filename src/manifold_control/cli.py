@@ -275,7 +275,7 @@ def cmd_gradcheck(args: argparse.Namespace) -> None:
     from manifold_control.learning import pathwise
 
     data = pathwise.gradcheck(args.model, directions=args.directions, seed=args.seed,
-                              verbose=False)
+                              fd_scheme=args.fd_scheme, verbose=False)
     _emit(args, data, pathwise.format_report)
 
 
@@ -355,9 +355,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gif", help="write an animated GIF of the gait")
 
     p = add("gradcheck", cmd_gradcheck,
-            "compare the pathwise policy gradient with central finite differences")
+            "compare the pathwise policy gradient with finite differences")
     p.add_argument("--model", default="compass", choices=("compass", "rabbit"))
     p.add_argument("--directions", type=_positive_int, default=20)
+    p.add_argument("--fd-scheme", default="richardson", choices=("richardson", "central"),
+                   help="Richardson-extrapolated (default) or plain central differences")
     p.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("terrain", help="terrain tools")

@@ -457,9 +457,9 @@ class Problem:
     seconds: float
     dt: float
     description: str
-    #: central-difference step, relative to max(|G|, 1) (Frobenius), along unit directions
+    #: finite-difference step, relative to max(|G|, 1) (Frobenius), along unit directions
     fd_step: float = 1e-5
-    #: relative agreement with the central differences that :func:`gradcheck` requires
+    #: relative agreement with the finite differences that :func:`gradcheck` requires
     fd_tolerance: float = 1e-5
 
 
@@ -542,10 +542,11 @@ def rabbit_problem(*, n_pe: int = 400, gain_std: float = 0.0, seed: int = 0,
                    terrain_mod.slope(0.0), seconds, dt,
                    f"RABBIT ring of {n_pe} PEs fitted to {gait}, flat ground "
                    f"(fit rel. rms {ring.report['fit_rel_rms']:.2g})",
-                   # V is sharply nonlinear in G (narrow PEs, sigma ~ 1e3): 1e-5 |G| leaves
-                   # truncation errors up to 1e-2, and below 1e-8 |G| the rollout's own
-                   # noise dominates; at the best step the differences resolve ~1e-5
-                   fd_step=1e-8, fd_tolerance=1e-4)
+                   # V is sharply nonlinear in G (narrow PEs, sigma ~ 1e3): plain central
+                   # differences leave 3e-2 truncation at 3e-7 |G| and 2e-5 round-off noise
+                   # at 1e-8 |G|; Richardson's extrapolation at 3e-7 |G| resolves 2e-6
+                   # (measured over 20 directions: 1e-7 -> 3.5e-6, 1e-6 -> 3e-4)
+                   fd_step=3e-7, fd_tolerance=1e-5)
 
 
 PROBLEMS = {"compass": compass_problem, "rabbit": rabbit_problem}
@@ -571,15 +572,69 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
     return num / den if den > 0 else (0.0 if num == 0 else math.inf)
 
 
+FD_SCHEMES = ("richardson", "central")
+
+
+def random_directions(shape: tuple[int, ...], count: int, seed: int = 0) -> np.ndarray:
+    """``count`` seeded random directions of the gains, each of unit Frobenius norm."""
+    rng = np.random.default_rng(seed)
+    dirs = rng.standard_normal((count,) + tuple(shape))
+    return dirs / np.linalg.norm(dirs.reshape(count, -1), axis=1).reshape(
+        (count,) + (1,) * len(shape))
+
+
+def finite_differences(problem: Problem, dirs: np.ndarray, h: float,
+                       scheme: str = "richardson") -> tuple[np.ndarray, set[int]]:
+    """Directional derivatives of the problem's value along ``dirs`` by differences.
+
+    ``"central"``: ``D(h) = (V(G + h d) - V(G - h d)) / 2h``, error ``c h^2`` plus
+    round-off ``~eps_V / h``. ``"richardson"``: ``(4 D(h/2) - D(h)) / 3``, which cancels
+    the ``h^2`` term (error ``O(h^4)``) at twice the rollouts, so a larger ``h`` keeps
+    the round-off small.
+
+    Args:
+        problem: the gradient problem.
+        dirs: (K,) + gains shape, directions.
+        h: absolute step.
+        scheme: one of :data:`FD_SCHEMES`.
+
+    Returns:
+        ``(fd (K,), impact counts seen)``: the derivatives and the set of impact counts
+        of every perturbed rollout (one element when no impact came or went).
+    """
+    if scheme not in FD_SCHEMES:
+        raise ValueError(f"unknown finite-difference scheme {scheme!r} "
+                         f"(choose from {', '.join(FD_SCHEMES)})")
+    p = problem
+    gains = np.asarray(p.params.gains)
+    x0 = jnp.asarray(p.x0)
+    opts = _options(p.dt)
+    impacts: set[int] = set()
+
+    def central(d: np.ndarray, step: float) -> float:
+        ends = [simulate.rollout(p.walker, manifold.action,
+                                 p.params._replace(gains=jnp.asarray(gains + sign * step * d)),
+                                 x0, ground=p.ground, seconds=p.seconds, options=opts,
+                                 reward=p.reward) for sign in (1.0, -1.0)]
+        impacts.update(int(r.n_impacts) for r in ends)
+        return (float(ends[0].value) - float(ends[1].value)) / (2.0 * step)
+
+    if scheme == "central":
+        fd = [central(d, h) for d in dirs]
+    else:
+        fd = [(4.0 * central(d, 0.5 * h) - central(d, h)) / 3.0 for d in dirs]
+    return np.array(fd), impacts
+
+
 def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
-                  fd_step: float | None = None, forward: bool = True,
-                  ignored: bool = True, repeats: int = 1) -> dict:
-    """Compare the gradients of one problem with central finite differences.
+                  fd_step: float | None = None, fd_scheme: str = "richardson",
+                  forward: bool = True, ignored: bool = True, repeats: int = 1) -> dict:
+    """Compare the gradients of one problem with finite differences.
 
     ``directions`` random unit (Frobenius) directions ``d`` of the gains, seeded; the
-    central difference ``(V(G + h d) - V(G - h d)) / 2h`` with ``h = fd_step * max(|G|,
-    1)`` (``fd_step`` defaults to the problem's) against ``<grad, d>``; per direction the
-    relative error ``|ad - fd| / |fd|``.
+    finite differences of :func:`finite_differences` (``fd_scheme``) with ``h = fd_step
+    * max(|G|, 1)`` (``fd_step`` defaults to the problem's) against ``<grad, d>``; per
+    direction the relative error ``|ad - fd| / |fd|``.
 
     Returns:
         A JSON-able dict: value, n_impacts, outcome, max and median relative errors of
@@ -601,18 +656,11 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
         lambda: value_and_grad_reverse(p.walker, p.reward, p.params, x0, **kw), repeats)
     g_rev = np.asarray(g_rev)
     gains = np.asarray(p.params.gains)
-    rng = np.random.default_rng(seed)
-    dirs = rng.standard_normal((directions,) + gains.shape)
-    dirs /= np.linalg.norm(dirs.reshape(directions, -1), axis=1)[:, None, None, None]
+    dirs = random_directions(gains.shape, directions, seed)
     h = (p.fd_step if fd_step is None else fd_step) * max(float(np.linalg.norm(gains)), 1.0)
-    fd = np.empty(directions)
-    impacts_same = True
     n_imp = int(base_roll.n_impacts)
-    for k in range(directions):
-        plus = roll(p.params._replace(gains=jnp.asarray(gains + h * dirs[k])))
-        minus = roll(p.params._replace(gains=jnp.asarray(gains - h * dirs[k])))
-        impacts_same &= int(plus.n_impacts) == n_imp == int(minus.n_impacts)
-        fd[k] = (float(plus.value) - float(minus.value)) / (2.0 * h)
+    fd, impacts = finite_differences(p, dirs, h, fd_scheme)
+    impacts_same = impacts == {n_imp}
 
     def errors(g):
         ad = np.einsum("kabc,abc->k", dirs, g)
@@ -627,7 +675,8 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
         "value": float(v_rev), "value_rollout": float(base_roll.value),
         "n_impacts": n_imp, "outcome": simulate.outcome_name(base_roll.outcome),
         "grad_norm": float(np.linalg.norm(g_rev)),
-        "directions": directions, "fd_step": h, "fd_impacts_consistent": bool(impacts_same),
+        "directions": directions, "fd_step": h, "fd_scheme": fd_scheme,
+        "fd_impacts_consistent": bool(impacts_same),
         "fd_abs_median": float(np.median(np.abs(fd))),
     }
     out["rev_vs_fd_max"], out["rev_vs_fd_median"] = errors(g_rev)
@@ -654,7 +703,7 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
             novj = forward_sensitivities(p.walker, p.reward, p.params, x0,
                                          event_terms="no_value_jump", **kw)
             out["value_jump_ignored_vs_rev"] = _rel(np.asarray(novj.grad), g_rev)
-    timings["fd_estimate_s"] = 2 * gains.size * roll_s
+    timings["fd_estimate_s"] = 2 * gains.size * roll_s  # plain central differences
     timings["reverse_over_rollout"] = rev_s / roll_s
     if forward:
         timings["forward_over_rollout"] = timings["forward_s"] / roll_s
@@ -664,7 +713,8 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
 
 
 def gradcheck(walker_name: str, *, directions: int = 20, seed: int = 0,
-              fd_step: float | None = None, forward: bool = True, n_pe: int | None = None,
+              fd_step: float | None = None, fd_scheme: str = "richardson",
+              forward: bool = True, n_pe: int | None = None,
               seconds: float | None = None, dt: float = DEFAULT_DT,
               verbose: bool = True) -> dict:
     """Check the pathwise gradients of a registered walker's manifold controller.
@@ -673,7 +723,7 @@ def gradcheck(walker_name: str, *, directions: int = 20, seed: int = 0,
     ``"rabbit"``: :func:`rabbit_problem` (400 PEs on the HZD gait, 2 s). See
     :func:`check_problem` for what is compared and returned. The gradients pass when
     the rollout crosses at least 3 impacts, the reverse gradient is within the problem's
-    ``fd_tolerance`` (1e-5 compass, 1e-4 RABBIT) of the finite differences in every
+    ``fd_tolerance`` (1e-5) of the finite differences in every
     direction, and forward and reverse agree to 1e-8 (``result["passed"]``).
 
     Args:
@@ -681,7 +731,8 @@ def gradcheck(walker_name: str, *, directions: int = 20, seed: int = 0,
         directions: random gain directions for the finite differences.
         seed: seeds the directions (and the compass ring's random gains).
         fd_step: finite-difference step relative to ``max(|G|, 1)`` (default: the
-            problem's, 1e-5 for the compass gait, 1e-8 for RABBIT).
+            problem's, 1e-5 for the compass gait, 3e-7 for RABBIT).
+        fd_scheme: ``"richardson"`` (default) or ``"central"`` (:func:`finite_differences`).
         forward: also run the forward-sensitivity integrator.
         n_pe, seconds, dt: override the problem's defaults.
         verbose: print a summary.
@@ -700,7 +751,8 @@ def gradcheck(walker_name: str, *, directions: int = 20, seed: int = 0,
     problem = PROBLEMS[walker_name](**kw)
     setup_s = time.perf_counter() - t0
     out = {"model": walker_name, **check_problem(problem, directions=directions, seed=seed,
-                                                 fd_step=fd_step, forward=forward)}
+                                                 fd_step=fd_step, fd_scheme=fd_scheme,
+                                                 forward=forward)}
     out["setup_s"] = setup_s
     out["fd_tolerance"] = problem.fd_tolerance
     out["passed"] = bool(out["n_impacts"] >= 3 and out["fd_impacts_consistent"]
@@ -718,7 +770,8 @@ def format_report(r: dict) -> str:
         f"{r['model']}: {r['description']}",
         f"  {r['n_gains']} gains, {r['seconds']} s at dt {r['dt']}: {r['n_impacts']} impacts, "
         f"outcome {r['outcome']}, V = {r['value']:.12g}, |dV/dG| = {r['grad_norm']:.6g}",
-        f"  reverse vs central FD ({r['directions']} directions, h = {r['fd_step']:.3g}): "
+        f"  reverse vs {r['fd_scheme']} FD ({r['directions']} directions, "
+        f"h = {r['fd_step']:.3g}): "
         f"max {r['rev_vs_fd_max']:.3g}, median {r['rev_vs_fd_median']:.3g}",
     ]
     if "fwd_vs_rev" in r:
