@@ -13,3 +13,16 @@ def compass():
     from manifold_control.walkers.compass_gait import CompassGait
 
     return CompassGait()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop JAX's compiled programs after each test module.
+
+    A whole-suite process otherwise keeps every executable it ever compiled (7+ GB and
+    tens of thousands of memory mappings by the end of the suite; the process crashed
+    inside XLA's compiler late in the suite, near the kernel's default
+    ``vm.max_map_count`` of 65530).
+    """
+    yield
+    jax.clear_caches()

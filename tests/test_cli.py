@@ -125,5 +125,7 @@ def test_walk_hzd_on_flat_ground(tmp_path):
 
 
 def test_gradcheck_compass():
-    d = run_json("gradcheck", "--model", "compass", "--directions", "6")
+    # reverse mode only: tests/test_pathwise.py checks the forward sensitivities in-process
+    d = run_json("gradcheck", "--model", "compass", "--directions", "6", "--no-forward")
     assert d["n_impacts"] >= 3 and d["rev_vs_fd_max"] < 1e-5 and d["passed"] is True
+    assert d["fd_scheme"] == "richardson" and "fwd_vs_rev" not in d

@@ -275,7 +275,8 @@ def cmd_gradcheck(args: argparse.Namespace) -> None:
     from manifold_control.learning import pathwise
 
     data = pathwise.gradcheck(args.model, directions=args.directions, seed=args.seed,
-                              fd_scheme=args.fd_scheme, verbose=False)
+                              fd_scheme=args.fd_scheme, forward=not args.no_forward,
+                              verbose=False)
     _emit(args, data, pathwise.format_report)
 
 
@@ -360,6 +361,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--directions", type=_positive_int, default=20)
     p.add_argument("--fd-scheme", default="richardson", choices=("richardson", "central"),
                    help="Richardson-extrapolated (default) or plain central differences")
+    p.add_argument("--no-forward", action="store_true",
+                   help="check reverse mode only (skip the forward-sensitivity integrator)")
     p.add_argument("--seed", type=int, default=0)
 
     p = sub.add_parser("terrain", help="terrain tools")

@@ -88,6 +88,11 @@ class RabbitConfig:
     iterations: int = 20
     horizon: float = 2.0  #: T of eq. 4 for the gradient (s); ~3.4 steps
     eta_fraction: float = 1e-3  #: eta = 0.1% of |G|
+    #: how dV/dG is computed (:data:`manifold_control.learning.pathwise.METHODS`): reverse
+    #: mode is the faster per gradient at 400 PEs (1.1 s against 5.1 s forward), but its
+    #: first compilation takes ~5 min on 2 cores against ~50 s for forward sensitivities;
+    #: both give the same gradient (relative difference 1e-9)
+    gradient_method: str = "reverse"
     #: half-width of the finite-difference probe of every step, relative to |G|
     probe_step: float = 1e-8
     velocity_weight: float = 10.0  #: eq. 8
@@ -101,12 +106,15 @@ class RabbitConfig:
 
     @staticmethod
     def quick() -> RabbitConfig:
-        """A small run for tests and demos: 2 iterations, 40 PEs, short horizons."""
+        """A small run for tests and demos: 2 iterations, 40 PEs, short horizons, forward
+        sensitivities (their compilation is ~6x shorter than reverse mode's: 48 s against
+        285 s for this ring, measured under load)."""
         return RabbitConfig(
             ring=ring_mod.RingOptions(n_pe=40, dt=2e-3, settle_strides=4, settle_tol=1e-4,
                                       width=0.01, samples_per_pe=2, fit="taylor",
                                       mean_spacing=0.3),
-            iterations=2, horizon=0.7, margin_span=(-0.05, 0.05), margin_step=0.05,
+            iterations=2, horizon=0.7, gradient_method="forward",
+            margin_span=(-0.05, 0.05), margin_step=0.05,
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
                                      max_length=0.5))
@@ -128,7 +136,8 @@ class _Run(rundir.RunDir):
         ground = terrain_mod.slope(prev.incline)
         val, grad = pathwise.value_and_grad(self.walker, self.reward, prev.params,
                                             prev.start_state, ground=ground,
-                                            seconds=cfg.horizon, dt=cfg.dt)
+                                            seconds=cfg.horizon, dt=cfg.dt,
+                                            method=cfg.gradient_method)
         new = pathwise.gradient_step(prev.params, grad, cfg.eta_fraction)
 
         def v(params):
