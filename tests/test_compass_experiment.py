@@ -116,6 +116,26 @@ def test_incline_offsets_average_the_value_over_inclines(quick_run):
     assert both == pytest.approx(np.mean(single), abs=1e-9)
 
 
+def test_perturbed_starts_average_the_value_over_start_states(quick_run):
+    """starts=3 (the experiment's default) values a candidate from the ring's start state
+    and two perturbed copies: the mean of the three single-start values."""
+    out, _ = quick_run
+    stored = files.load_controller(os.path.join(out, "rings", "ring_start.npz"))
+    x0 = np.asarray(stored.metadata["info"]["start_state"])
+    assert compass.CompassConfig().search.starts == 3
+    three = dataclasses.replace(compass.CompassConfig.quick().search, starts=3)
+    one = dataclasses.replace(three, starts=1)
+    walker, reward = compass.CompassGait(), rewards.ProgressReward()
+    starts = random_search._start_states(x0, np.asarray(stored.params.scale), three)
+    assert starts.shape == (3, 4) and np.all(starts[0] == x0) and np.all(starts[1] != x0)
+    single = [random_search.evaluate(walker, reward, stored.params, s, incline=-0.05,
+                                     config=one, dt=5e-3) for s in starts]
+    mean = random_search.evaluate(walker, reward, stored.params, x0, incline=-0.05,
+                                  config=three, dt=5e-3)
+    assert single[0] != pytest.approx(single[1])
+    assert mean == pytest.approx(np.mean(single), abs=1e-9)
+
+
 def test_ring_gains_stay_moderate_with_the_default_ridge(quick_run):
     """The ridge keeps each PE's local policy near its action: no large cancelling gains."""
     out, _ = quick_run

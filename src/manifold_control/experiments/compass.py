@@ -71,7 +71,12 @@ class CompassConfig:
     #: does not (measured at dt 5 ms: 14% -> 55% composite success on the first 20 rough
     #: terrains; the default run at 10 ms, another realization of the search: 22% of 50)
     ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
-    search: random_search.RandomSearchConfig = random_search.RandomSearchConfig()
+    #: starts=3: each candidate is valued from the ring's start state and two perturbed
+    #: copies (std 0.02 scaled), so the adopted gains also recover from a disturbed step.
+    #: The paper's single start (starts=1), reshaped with seeds 0, 1, 2: composite 22%, 4%,
+    #: 54% over 50 rough terrains; starts=3: 34%, 100%, 74%, and the seed-0 showcase is
+    #: crossed (with one start it falls after 15 steps)
+    search: random_search.RandomSearchConfig = random_search.RandomSearchConfig(starts=3)
     effort_weight: float = 0.01  #: of the reward r = v_hip_x - effort_weight u^2
     margin_span: tuple[float, float] = (-0.3, 0.1)
     margin_step: float = 0.01

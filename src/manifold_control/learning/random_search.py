@@ -59,7 +59,8 @@ class RandomSearchConfig:
     #: training incline only, the paper's); e.g. ``(-0.01, 0.0, 0.01)`` rewards gains
     #: that also walk on the neighbouring inclines (a wide margin of stability). Measured
     #: on the compass experiment (seed 0, ridge 1e-4): (-0.01, 0, 0.01) made the composite
-    #: worse (0/20 rough terrains vs 11-13/20), so the default stays the paper's
+    #: worse (0/20 rough terrains vs 11-13/20), and so did (-0.02, ..., 0.02) (0/20 at
+    #: dt 10 ms, against 6/20), so the default stays the paper's
     incline_offsets: tuple[float, ...] = (0.0,)
 
 
