@@ -62,7 +62,7 @@ length.
 :func:`gradient_step` is the paper's update ``G_new = G + eta dG`` (Sec. III-B.2 and
 IV-B), :func:`make_improve` wraps gradient and step as a learner for
 :func:`manifold_control.learning.shaping.shape`, and :func:`gradcheck` compares the
-gradients with central finite differences.
+gradients with (Richardson-extrapolated) finite differences.
 """
 
 from __future__ import annotations
