@@ -575,6 +575,14 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 FD_SCHEMES = ("richardson", "central")
 
 
+def _problem_rollout(problem: Problem, gains: Any) -> simulate.Rollout:
+    """One rollout (with the reward) of the problem's controller with ``gains``."""
+    p = problem
+    return simulate.rollout(p.walker, manifold.action, p.params._replace(gains=jnp.asarray(gains)),
+                            jnp.asarray(p.x0), ground=p.ground, seconds=p.seconds,
+                            options=_options(p.dt), reward=p.reward)
+
+
 def random_directions(shape: tuple[int, ...], count: int, seed: int = 0) -> np.ndarray:
     """``count`` seeded random directions of the gains, each of unit Frobenius norm."""
     rng = np.random.default_rng(seed)
@@ -605,17 +613,11 @@ def finite_differences(problem: Problem, dirs: np.ndarray, h: float,
     if scheme not in FD_SCHEMES:
         raise ValueError(f"unknown finite-difference scheme {scheme!r} "
                          f"(choose from {', '.join(FD_SCHEMES)})")
-    p = problem
-    gains = np.asarray(p.params.gains)
-    x0 = jnp.asarray(p.x0)
-    opts = _options(p.dt)
+    gains = np.asarray(problem.params.gains)
     impacts: set[int] = set()
 
     def central(d: np.ndarray, step: float) -> float:
-        ends = [simulate.rollout(p.walker, manifold.action,
-                                 p.params._replace(gains=jnp.asarray(gains + sign * step * d)),
-                                 x0, ground=p.ground, seconds=p.seconds, options=opts,
-                                 reward=p.reward) for sign in (1.0, -1.0)]
+        ends = [_problem_rollout(problem, gains + sign * step * d) for sign in (1.0, -1.0)]
         impacts.update(int(r.n_impacts) for r in ends)
         return (float(ends[0].value) - float(ends[1].value)) / (2.0 * step)
 
@@ -644,14 +646,8 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
     """
     p = problem
     kw = dict(ground=p.ground, seconds=p.seconds, dt=p.dt)
-    opts = _options(p.dt)
     x0 = jnp.asarray(p.x0)
-
-    def roll(params):
-        return simulate.rollout(p.walker, manifold.action, params, x0, ground=p.ground,
-                                seconds=p.seconds, options=opts, reward=p.reward)
-
-    base_roll, roll_first, roll_s = timed(lambda: roll(p.params), repeats)
+    base_roll, roll_first, roll_s = timed(lambda: _problem_rollout(p, p.params.gains), repeats)
     (v_rev, g_rev), rev_first, rev_s = timed(
         lambda: value_and_grad_reverse(p.walker, p.reward, p.params, x0, **kw), repeats)
     g_rev = np.asarray(g_rev)
