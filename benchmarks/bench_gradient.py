@@ -14,8 +14,9 @@ For a RABBIT manifold controller of 400 PEs (10-D state, 4 controls: 400 x 11 x 
 
 and prints each against one rollout (the target for the default method: <= 10x).
 Every timing is the best of ``--repeats`` runs after a first (compiling) call; the
-compile times are reported too. The machine may be shared: the best run is the least
-disturbed one.
+compile times are reported too. The repeats are interleaved (rollout, reverse, forward,
+rollout, ...), so a change of load on a shared machine affects every method alike and the
+ratios stay meaningful; the best run is the least disturbed one.
 
 Controllers. RABBIT: a ring of 400 PEs fitted (:func:`manifold_control.control.ring.
 build_ring`) to an HZD gait on flat ground -- the shipped gait
@@ -64,21 +65,28 @@ def bench(problem: pathwise.Problem, *, repeats: int, fd_directions: int,
         return simulate.rollout(p.walker, manifold.action, params, x0, ground=p.ground,
                                 seconds=p.seconds, options=opts, reward=p.reward)
 
-    res, roll_first, roll_s = pathwise.timed(lambda: roll(p.params), repeats)
-    (_, g_rev), rev_first, rev_s = pathwise.timed(
-        lambda: pathwise.value_and_grad_reverse(p.walker, p.reward, p.params, x0, **kw), repeats)
+    methods = {
+        "rollout": lambda: roll(p.params),
+        "reverse": lambda: pathwise.value_and_grad_reverse(p.walker, p.reward, p.params, x0,
+                                                           **kw),
+    }
+    if forward:
+        methods["forward"] = lambda: pathwise.forward_sensitivities(
+            p.walker, p.reward, p.params, x0, **kw)
+    results, first, best = pathwise.timed(methods, repeats)
+    res, (_, g_rev) = results["rollout"], results["reverse"]
+    roll_s, rev_s = best["rollout"], best["reverse"]
     out = {
         "description": p.description, "n_gains": int(gains.size), "seconds": p.seconds,
         "dt": p.dt, "n_impacts": int(res.n_impacts),
         "outcome": simulate.outcome_name(res.outcome), "value": float(res.value),
-        "rollout_s": roll_s, "rollout_compile_s": roll_first - roll_s,
-        "reverse_s": rev_s, "reverse_compile_s": rev_first - rev_s,
+        "rollout_s": roll_s, "rollout_compile_s": first["rollout"] - roll_s,
+        "reverse_s": rev_s, "reverse_compile_s": first["reverse"] - rev_s,
     }
     if forward:
-        fwd, fwd_first, fwd_s = pathwise.timed(lambda: pathwise.forward_sensitivities(
-            p.walker, p.reward, p.params, x0, **kw), repeats)
-        g_fwd = np.asarray(fwd.grad)
-        out.update(forward_s=fwd_s, forward_compile_s=fwd_first - fwd_s,
+        fwd_s = best["forward"]
+        g_fwd = np.asarray(results["forward"].grad)
+        out.update(forward_s=fwd_s, forward_compile_s=first["forward"] - fwd_s,
                    fwd_vs_rev=float(np.linalg.norm(g_fwd - np.asarray(g_rev))
                                     / max(float(np.linalg.norm(np.asarray(g_rev))), 1e-300)))
     rng = np.random.default_rng(0)

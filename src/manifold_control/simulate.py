@@ -336,14 +336,21 @@ def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, opti
                                      n_steps * options.dt)
     width = 2 * n + 5
 
+    # Reverse mode: each step is rematerialized (jax.checkpoint), so the backward pass
+    # keeps one carry per step and recomputes the step's intermediates, instead of
+    # stacking every intermediate of every step (hundreds of small arrays per step for
+    # RABBIT's dynamics: ~3x slower on CPU than recomputing them)
+    advance_remat = jax.checkpoint(advance, prevent_cse=False)
+    resolve_remat = jax.checkpoint(resolve, prevent_cse=False)
+
     def inner(c, _):
-        c = advance(c)
+        c = advance_remat(c)
         return c, ((c.t, c.z[:n], c.foot) if options.record else None)
 
     def outer(c, _):
         c, dense = lax.scan(inner, c, None, length=_CHUNK)
         empty = jnp.full((width,), jnp.nan, x0.dtype)
-        c, row = lax.cond(c.pending, resolve, lambda c: (c, empty), c)
+        c, row = lax.cond(c.pending, resolve_remat, lambda c: (c, empty), c)
         return c, (row, ~jnp.isnan(row[0]), dense)
 
     n_chunks = n_chunks_for(n_steps, options)

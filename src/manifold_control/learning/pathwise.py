@@ -552,17 +552,26 @@ def rabbit_problem(*, n_pe: int = 400, gain_std: float = 0.0, seed: int = 0,
 PROBLEMS = {"compass": compass_problem, "rabbit": rabbit_problem}
 
 
-def timed(fn: Callable, repeats: int = 1) -> tuple[Any, float, float]:
-    """(result, first call's time incl. compilation, best time of ``repeats`` more)."""
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn())
-    first = time.perf_counter() - t0
-    best = math.inf
-    for _ in range(repeats):
+def timed(fns: dict[str, Callable], repeats: int = 1) -> tuple[dict, dict, dict]:
+    """Time several functions: each once (compiling), then ``repeats`` rounds of all of
+    them in turn, so that a change of load on a shared machine affects each alike.
+
+    Returns:
+        ``(result, first, best)`` keyed like ``fns``: each one's last result, its first
+        call's time (including compilation) and its best time over the rounds (s).
+    """
+    result, first = {}, {}
+    for name, fn in fns.items():
         t0 = time.perf_counter()
-        out = jax.block_until_ready(fn())
-        best = min(best, time.perf_counter() - t0)
-    return out, first, best
+        result[name] = jax.block_until_ready(fn())
+        first[name] = time.perf_counter() - t0
+    best = dict.fromkeys(fns, math.inf)
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            result[name] = jax.block_until_ready(fn())
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return result, first, best
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:
@@ -647,9 +656,15 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
     p = problem
     kw = dict(ground=p.ground, seconds=p.seconds, dt=p.dt)
     x0 = jnp.asarray(p.x0)
-    base_roll, roll_first, roll_s = timed(lambda: _problem_rollout(p, p.params.gains), repeats)
-    (v_rev, g_rev), rev_first, rev_s = timed(
-        lambda: value_and_grad_reverse(p.walker, p.reward, p.params, x0, **kw), repeats)
+    methods = {
+        "rollout": lambda: _problem_rollout(p, p.params.gains),
+        "reverse": lambda: value_and_grad_reverse(p.walker, p.reward, p.params, x0, **kw),
+    }
+    if forward:
+        methods["forward"] = lambda: forward_sensitivities(p.walker, p.reward, p.params, x0,
+                                                           **kw)
+    result, first, best = timed(methods, repeats)
+    base_roll, (v_rev, g_rev) = result["rollout"], result["reverse"]
     g_rev = np.asarray(g_rev)
     gains = np.asarray(p.params.gains)
     dirs = random_directions(gains.shape, directions, seed)
@@ -676,11 +691,10 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
         "fd_abs_median": float(np.median(np.abs(fd))),
     }
     out["rev_vs_fd_max"], out["rev_vs_fd_median"] = errors(g_rev)
-    timings = {"rollout_s": roll_s, "rollout_first_s": roll_first,
-               "reverse_s": rev_s, "reverse_first_s": rev_first}
+    timings = {f"{name}_{kind}": t[name] for name in methods
+               for kind, t in (("s", best), ("first_s", first))}
     if forward:
-        fwd, fwd_first, fwd_s = timed(lambda: forward_sensitivities(
-            p.walker, p.reward, p.params, x0, **kw), repeats)
+        fwd = result["forward"]
         g_fwd = np.asarray(fwd.grad)
         out["value_forward"] = float(fwd.value)
         out["fwd_vs_fd_max"], out["fwd_vs_fd_median"] = errors(g_fwd)
@@ -688,7 +702,6 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
         out["fwd_n_impacts"] = int(fwd.n_impacts)
         field = forward_sensitivities(p.walker, p.reward, p.params, x0, velocities="field", **kw)
         out["fwd_field_velocities_vs_rev"] = _rel(np.asarray(field.grad), g_rev)
-        timings.update(forward_s=fwd_s, forward_first_s=fwd_first)
         if ignored:
             none = forward_sensitivities(p.walker, p.reward, p.params, x0, event_terms="none",
                                          **kw)
@@ -699,10 +712,10 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
             novj = forward_sensitivities(p.walker, p.reward, p.params, x0,
                                          event_terms="no_value_jump", **kw)
             out["value_jump_ignored_vs_rev"] = _rel(np.asarray(novj.grad), g_rev)
-    timings["fd_estimate_s"] = 2 * gains.size * roll_s  # plain central differences
-    timings["reverse_over_rollout"] = rev_s / roll_s
+    timings["fd_estimate_s"] = 2 * gains.size * best["rollout"]  # plain central differences
+    timings["reverse_over_rollout"] = best["reverse"] / best["rollout"]
     if forward:
-        timings["forward_over_rollout"] = timings["forward_s"] / roll_s
+        timings["forward_over_rollout"] = best["forward"] / best["rollout"]
     timings["fd_over_rollout"] = 2.0 * gains.size
     out["timings"] = timings
     return out
