@@ -55,15 +55,23 @@ class Margins:
 def walk_inclines(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
                   inclines: np.ndarray, *, seconds: float = TEST_SECONDS,
                   options: simulate.SimOptions = simulate.SimOptions()) -> np.ndarray:
-    """Outcome codes (K,) of walking ``seconds`` from x0 on each constant slope."""
+    """Outcome codes (K,) of walking ``seconds`` from x0 on each constant slope.
+
+    The batch is padded to a power of two (repeating the last incline), so the margin
+    searches of many controllers, whose grids differ in length, share a few compiled
+    programs: a compass ring's 10 s batch compiles in ~20 s and runs in ~0.15 s.
+    """
     inclines = np.asarray(inclines, dtype=float)
+    count = inclines.size
+    inclines = np.concatenate(
+        [inclines, np.full((1 << (count - 1).bit_length()) - count, inclines[-1])])
     grounds = terrain.Terrain(jnp.tile(jnp.array([0.0, 1.0]), (inclines.size, 1)),
                               jnp.stack([jnp.zeros(inclines.size), jnp.tan(inclines)], axis=1))
     x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float64), (inclines.size, walker.n_state))
     res = simulate.rollout_batch(walker, policy, params, x0s, ground=grounds, seconds=seconds,
                                  options=dataclasses.replace(options, early_exit=True),
                                  batch_ground=True)
-    return np.asarray(res.outcome)
+    return np.asarray(res.outcome)[:count]
 
 
 def _refine(walker, policy, params, x0, ok_phi, bad_phi, rounds, points, seconds, options):
