@@ -3,7 +3,8 @@
 Protocol (every number a configuration default, :class:`CompassConfig`):
 
 1. The initial ring at incline -0.05 from the zero policy (the passive gait; exact).
-2. Shaping downhill: 10 iterations, the incline changing by -0.01; each iteration runs
+2. Shaping downhill: 12 iterations (the paper: 10), the incline changing by -0.01, to
+   -0.17, 0.02 beyond the rough terrain's steepest tile; each iteration runs
    the stochastic search (eta = 0.1, unit covariance, 3 adoptions, value = rewards summed
    over 20 steps) on the new incline, then relocates the manifold there.
 3. Shaping uphill: 10 iterations from the -0.05 ring, the incline changing by +0.005.
@@ -62,7 +63,15 @@ class CompassConfig:
     dt: float = 1e-2
     start_incline: float = -0.05
     down_step: float = -0.01
-    down_iterations: int = 10
+    #: 12, two iterations past the paper's 10: the down branch is shaped 0.02 rad beyond
+    #: the steepest tile of the rough terrain (``trials.extreme``). The walker reaches the
+    #: turn of the sweep with the momentum of the descent, and on the first tiles back up
+    #: its state runs past the manifold of the last ring (largest PE log-weight below -5)
+    #: and falls: every one of the 33 falls of the seed-0 composite with 10 iterations
+    #: happened on the way back up, at -0.14..-0.06, 19 of them leaving the manifold on
+    #: the first -0.14 tile. Composite success over the 50 rough terrains, seeds 0/1/2:
+    #: 10 iterations 34/100/74%, 11: 74/96/78%, 12: 90/94/78%
+    down_iterations: int = 12
     up_step: float = 0.005
     up_iterations: int = 10
     #: ridge 1e-4: the gain regression keeps each PE's local policy (eq. 1) near the
