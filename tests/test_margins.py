@@ -1,6 +1,5 @@
 """The 10 s margin test's batched walks: padding the batch changes no outcome."""
 
-import numpy as np
 
 from manifold_control import simulate
 from manifold_control.analysis import margins

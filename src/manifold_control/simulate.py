@@ -339,7 +339,7 @@ def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, opti
     # Reverse mode: each step is rematerialized (jax.checkpoint), so the backward pass
     # keeps one carry per step and recomputes the step's intermediates, instead of
     # stacking every intermediate of every step (hundreds of small arrays per step for
-    # RABBIT's dynamics: ~3x slower on CPU than recomputing them)
+    # RABBIT's dynamics); measured on the 400-PE RABBIT ring over 2 s: 0.91 s -> 0.53 s
     advance_remat = jax.checkpoint(advance, prevent_cse=False)
     resolve_remat = jax.checkpoint(resolve, prevent_cse=False)
 
