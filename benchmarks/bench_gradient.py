@@ -49,7 +49,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from manifold_control import simulate  # noqa: E402
-from manifold_control.control import manifold  # noqa: E402
 from manifold_control.learning import pathwise  # noqa: E402
 
 
@@ -58,15 +57,10 @@ def bench(problem: pathwise.Problem, *, repeats: int, fd_directions: int,
     p = problem
     x0 = jnp.asarray(p.x0)
     kw = dict(ground=p.ground, seconds=p.seconds, dt=p.dt)
-    opts = simulate.SimOptions(dt=p.dt)
     gains = np.asarray(p.params.gains)
 
-    def roll(params):
-        return simulate.rollout(p.walker, manifold.action, params, x0, ground=p.ground,
-                                seconds=p.seconds, options=opts, reward=p.reward)
-
     methods = {
-        "rollout": lambda: roll(p.params),
+        "rollout": lambda: pathwise.problem_rollout(p, gains),
         "reverse": lambda: pathwise.value_and_grad_reverse(p.walker, p.reward, p.params, x0,
                                                            **kw),
     }
@@ -87,17 +81,11 @@ def bench(problem: pathwise.Problem, *, repeats: int, fd_directions: int,
         fwd_s = best["forward"]
         g_fwd = np.asarray(results["forward"].grad)
         out.update(forward_s=fwd_s, forward_compile_s=first["forward"] - fwd_s,
-                   fwd_vs_rev=float(np.linalg.norm(g_fwd - np.asarray(g_rev))
-                                    / max(float(np.linalg.norm(np.asarray(g_rev))), 1e-300)))
-    rng = np.random.default_rng(0)
+                   fwd_vs_rev=pathwise.relative_difference(g_fwd, np.asarray(g_rev)))
+    dirs = pathwise.random_directions(gains.shape, fd_directions)
     h = 1e-5 * max(float(np.linalg.norm(gains)), 1.0)
     t0 = time.perf_counter()
-    for _ in range(fd_directions):
-        d = rng.standard_normal(gains.shape)
-        d /= np.linalg.norm(d)
-        plus = roll(p.params._replace(gains=jnp.asarray(gains + h * d)))
-        minus = roll(p.params._replace(gains=jnp.asarray(gains - h * d)))
-        _ = (float(plus.value) - float(minus.value)) / (2.0 * h)
+    pathwise.finite_differences(p, dirs, h, "central")
     per_direction = (time.perf_counter() - t0) / max(fd_directions, 1)
     out.update(fd_per_direction_s=per_direction, fd_estimate_s=per_direction * gains.size,
                fd_model_s=2.0 * gains.size * roll_s)

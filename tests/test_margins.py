@@ -1,6 +1,5 @@
 """The 10 s margin test's batched walks: padding the batch changes no outcome."""
 
-
 from manifold_control import simulate
 from manifold_control.analysis import margins
 from manifold_control.walkers import base

@@ -47,10 +47,6 @@ def tiled_ground() -> terrain.Terrain:
     return terrain.Terrain(jnp.asarray(xs), jnp.asarray(ys))
 
 
-def _rel(a, b):
-    return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(np.asarray(b)))
-
-
 def _directional_errors(dirs, fd, grad):
     ad = np.einsum("kabc,abc->k", dirs, np.asarray(grad))
     return np.abs(ad - fd) / np.abs(fd)
@@ -109,17 +105,17 @@ def test_reverse_gradient_matches_finite_differences(compass):
 
 def test_forward_sensitivities_match_reverse(compass):
     g_rev = compass["g_rev"]
-    assert _rel(compass["fwd"][("full", "step")].grad, g_rev) < 1e-8
+    assert pathwise.relative_difference(compass["fwd"][("full", "step")].grad, g_rev) < 1e-8
     # the literal fields f(x-), f(x+) at the event differ from the discrete rollout's
     # derivative by the integrator's truncation error only
-    assert _rel(compass["fwd"][("full", "field")].grad, g_rev) < 1e-6
+    assert pathwise.relative_difference(compass["fwd"][("full", "field")].grad, g_rev) < 1e-6
     err = _directional_errors(compass["dirs"], compass["fd"], compass["fwd"][("full", "step")].grad)
     assert np.max(err) < 1e-5
 
 
 def test_ignoring_the_event_time_gives_a_wrong_gradient(compass):
     none = compass["fwd"][("none", "step")].grad
-    assert _rel(none, compass["g_rev"]) > 1e-1
+    assert pathwise.relative_difference(none, compass["g_rev"]) > 1e-1
     err = _directional_errors(compass["dirs"], compass["fd"], none)
     assert np.median(err) > 1e-3
 
@@ -128,7 +124,7 @@ def test_the_value_jump_at_impacts_is_needed(compass):
     # the state's saltation kept, the value's (r- - r+) tau_G dropped: wrong, because the
     # stance angle in the reward jumps at every heel strike
     novj = compass["fwd"][("no_value_jump", "step")].grad
-    assert _rel(novj, compass["g_rev"]) > 1e-1
+    assert pathwise.relative_difference(novj, compass["g_rev"]) > 1e-1
     assert np.median(_directional_errors(compass["dirs"], compass["fd"], novj)) > 1e-3
 
 
@@ -203,8 +199,8 @@ def test_rabbit_gradients(rabbit):
     # Richardson-extrapolated differences of this sharply nonlinear value resolve ~2e-6
     assert np.max(_directional_errors(r["dirs"], r["fd"], fwd)) < p.fd_tolerance
     assert np.max(_directional_errors(r["dirs"], r["fd"], r["g_rev"])) < p.fd_tolerance
-    assert _rel(fwd, r["g_rev"]) < 1e-8
-    assert _rel(r["fwd"][("none", "step")].grad, r["g_rev"]) > 1e-1
+    assert pathwise.relative_difference(fwd, r["g_rev"]) < 1e-8
+    assert pathwise.relative_difference(r["fwd"][("none", "step")].grad, r["g_rev"]) > 1e-1
 
 
 def test_make_improve_takes_one_gradient_step(compass, compass_problem):

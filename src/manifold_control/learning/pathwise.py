@@ -574,8 +574,9 @@ def timed(fns: dict[str, Callable], repeats: int = 1) -> tuple[dict, dict, dict]
     return result, first, best
 
 
-def _rel(a: np.ndarray, b: np.ndarray) -> float:
+def relative_difference(a: np.ndarray, b: np.ndarray) -> float:
     """|a - b| / |b| (Frobenius), 0 when both vanish."""
+    a, b = np.asarray(a), np.asarray(b)
     den = float(np.linalg.norm(b))
     num = float(np.linalg.norm(a - b))
     return num / den if den > 0 else (0.0 if num == 0 else math.inf)
@@ -584,7 +585,7 @@ def _rel(a: np.ndarray, b: np.ndarray) -> float:
 FD_SCHEMES = ("richardson", "central")
 
 
-def _problem_rollout(problem: Problem, gains: Any) -> simulate.Rollout:
+def problem_rollout(problem: Problem, gains: Any) -> simulate.Rollout:
     """One rollout (with the reward) of the problem's controller with ``gains``."""
     p = problem
     return simulate.rollout(p.walker, manifold.action, p.params._replace(gains=jnp.asarray(gains)),
@@ -626,7 +627,7 @@ def finite_differences(problem: Problem, dirs: np.ndarray, h: float,
     impacts: set[int] = set()
 
     def central(d: np.ndarray, step: float) -> float:
-        ends = [_problem_rollout(problem, gains + sign * step * d) for sign in (1.0, -1.0)]
+        ends = [problem_rollout(problem, gains + sign * step * d) for sign in (1.0, -1.0)]
         impacts.update(int(r.n_impacts) for r in ends)
         return (float(ends[0].value) - float(ends[1].value)) / (2.0 * step)
 
@@ -657,7 +658,7 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
     kw = dict(ground=p.ground, seconds=p.seconds, dt=p.dt)
     x0 = jnp.asarray(p.x0)
     methods = {
-        "rollout": lambda: _problem_rollout(p, p.params.gains),
+        "rollout": lambda: problem_rollout(p, p.params.gains),
         "reverse": lambda: value_and_grad_reverse(p.walker, p.reward, p.params, x0, **kw),
     }
     if forward:
@@ -698,20 +699,20 @@ def check_problem(problem: Problem, *, directions: int = 20, seed: int = 0,
         g_fwd = np.asarray(fwd.grad)
         out["value_forward"] = float(fwd.value)
         out["fwd_vs_fd_max"], out["fwd_vs_fd_median"] = errors(g_fwd)
-        out["fwd_vs_rev"] = _rel(g_fwd, g_rev)
+        out["fwd_vs_rev"] = relative_difference(g_fwd, g_rev)
         out["fwd_n_impacts"] = int(fwd.n_impacts)
         field = forward_sensitivities(p.walker, p.reward, p.params, x0, velocities="field", **kw)
-        out["fwd_field_velocities_vs_rev"] = _rel(np.asarray(field.grad), g_rev)
+        out["fwd_field_velocities_vs_rev"] = relative_difference(np.asarray(field.grad), g_rev)
         if ignored:
             none = forward_sensitivities(p.walker, p.reward, p.params, x0, event_terms="none",
                                          **kw)
             g_none = np.asarray(none.grad)
-            out["event_time_ignored_vs_rev"] = _rel(g_none, g_rev)
+            out["event_time_ignored_vs_rev"] = relative_difference(g_none, g_rev)
             out["event_time_ignored_vs_fd_max"], out["event_time_ignored_vs_fd_median"] = \
                 errors(g_none)
             novj = forward_sensitivities(p.walker, p.reward, p.params, x0,
                                          event_terms="no_value_jump", **kw)
-            out["value_jump_ignored_vs_rev"] = _rel(np.asarray(novj.grad), g_rev)
+            out["value_jump_ignored_vs_rev"] = relative_difference(np.asarray(novj.grad), g_rev)
     timings["fd_estimate_s"] = 2 * gains.size * best["rollout"]  # plain central differences
     timings["reverse_over_rollout"] = best["reverse"] / best["rollout"]
     if forward:
