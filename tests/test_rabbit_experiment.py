@@ -26,16 +26,25 @@ def test_quick_run_writes_every_file(quick_run):
                  "rough_success.png", "rough_terrain.gif", "rough_terrain.json"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     assert sorted(os.listdir(os.path.join(out, "rings"))) == [
-        "iter_00.npz", "iter_01.npz", "iter_02.npz"]
+        "anchor.npz", "iter_00.npz", "iter_01.npz", "iter_02.npz"]
     assert sorted(os.listdir(os.path.join(out, "measurements"))) == [
-        "composite.json", "hzd.json", "iter_00.json", "iter_01.json", "iter_02.json"]
+        "anchor.json", "composite.json", "hzd.json", "iter_00.json", "iter_01.json",
+        "iter_02.json", "partners"]
+    assert sorted(os.listdir(os.path.join(out, "measurements", "partners"))) == [
+        "iter_00.json", "iter_01.json", "iter_02.json"]
     comp = files.load_controller(os.path.join(out, "composite.npz"), walker="rabbit")
+    anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
+    # the composite is the anchor and the iteration that walks the most tile inclines
+    # with it (ties: the later one)
     assert comp.kind == "composite" and len(comp.rings) == 2
-    assert comp.params.centers.shape == (2 * 40, 10)
+    walks = summary["composite"]["candidates"]
+    best = max(sorted(walks), key=lambda name: (walks[name], name))
+    assert summary["composite"]["rings"] == ["anchor", best]
+    assert comp.params.centers.shape == (anchor.params.centers.shape[0] + 40, 10)
     on_disk = json.load(open(os.path.join(out, "summary.json")))
     assert on_disk["composite"]["rings"] == summary["composite"]["rings"]
-    assert set(on_disk["rough_terrain_stats"]) == {"composite", "hzd", "iter_00", "iter_01",
-                                                   "iter_02"}
+    assert set(on_disk["rough_terrain_stats"]) == {"anchor", "composite", "hzd", "iter_00",
+                                                   "iter_01", "iter_02"}
     for phase in ("initial_ring", "shaping", "measure", "rough_terrain", "figures", "total"):
         assert on_disk["wall_s"][phase] > 0
 
@@ -49,6 +58,22 @@ def test_initial_ring_approximates_the_hzd_controller(quick_run):
     assert ring0["margins"]["lower"] is not None
     assert 0.5 < ring0["cost_ratio_to_hzd"] < 2.0
     assert summary["hzd"]["multipliers"][0] < 1.0
+
+
+def test_the_anchor_is_the_hzd_controller_on_the_lowest_incline(quick_run):
+    out, summary = quick_run
+    ring0 = files.load_controller(os.path.join(out, "rings", "iter_00.npz"), walker="rabbit")
+    anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
+    assert summary["anchor"]["incline"] == rabbit.RabbitConfig.quick().anchor_incline
+    # composable with the initial ring (same M and sigma) and as dense
+    assert (anchor.params.scale == ring0.params.scale).all()
+    assert float(anchor.params.sigma) == float(ring0.params.sigma)
+    assert anchor.metadata["info"]["mean_spacing"] == pytest.approx(
+        summary["initial_ring"]["mean_spacing"], rel=0.05)
+    # it walks on its own incline, and approximates the HZD torques there (40 PEs at
+    # spacing 0.3 are coarse: 26% rms along the cycle)
+    assert summary["anchor"]["margins"]["lower"] is not None
+    assert anchor.metadata["info"]["fit_rel_rms"] < 0.5
 
 
 def test_every_gradient_step_increases_the_value(quick_run):

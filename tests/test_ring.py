@@ -140,6 +140,23 @@ def test_mean_spacing_option_rescales_m(compass, passive_ring):
     assert r.report["max_share"] == pytest.approx(passive_ring.report["max_share"], abs=1e-6)
 
 
+def test_a_ring_on_another_incline_keeps_m_sigma_and_spacing(compass, passive_ring):
+    # the passive gait on -0.07 is a longer stride: the spacing rule adds PEs for it
+    base = passive_ring.params
+    r = ring_mod.build_ring(compass, simulate.ZeroPolicy(1), None, passive_ring.start_state,
+                            incline=-0.07, scale=np.asarray(base.scale),
+                            sigma=float(base.sigma), spacing=ring_mod.manifold_spacing(base),
+                            options=OPTS)
+    np.testing.assert_array_equal(np.asarray(r.params.scale), np.asarray(base.scale))
+    assert float(r.params.sigma) == float(base.sigma)
+    assert r.params.centers.shape[0] > base.centers.shape[0]
+    assert ring_mod.manifold_spacing(r.params) == pytest.approx(
+        ring_mod.manifold_spacing(base), rel=0.05)
+    with pytest.raises(ValueError, match="spacing needs the scale"):
+        ring_mod.build_ring(compass, simulate.ZeroPolicy(1), None, passive_ring.start_state,
+                            incline=PHI, spacing=0.1, options=OPTS)
+
+
 def test_unknown_fit_method_is_refused():
     with pytest.raises(ValueError, match="ring fit must be one of"):
         ring_mod.RingOptions(fit="magic")

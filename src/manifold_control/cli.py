@@ -227,6 +227,8 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
             config = dataclasses.replace(config, eta_fraction=args.eta_fraction)
         if args.u_max is not None:
             config = dataclasses.replace(config, u_max=args.u_max)
+        if args.no_anchor:
+            config = dataclasses.replace(config, anchor_incline=None)
         summary = rabbit.run(args.out, config, progress=not args.quiet)
     data = {"out": args.out, **summary}
     _emit(args, data, lambda d: (
@@ -343,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="RABBIT: gradient step as a fraction of |G| (default 0.001, the paper's)")
     p.add_argument("--u-max", type=_positive, default=None,
                    help="RABBIT: u_max of the reward, eq. 8 (default 120, the paper's)")
+    p.add_argument("--no-anchor", action="store_true",
+                   help="RABBIT: no anchor ring; the composite is the paper's three "
+                        "iterations chosen from the margins")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")

@@ -153,8 +153,13 @@ def default_scale(cycle: Cycle, n_pe: int | None = None,
         return scale
     if n_pe is None or n_pe < 2:
         raise ValueError("mean_spacing needs the number of PEs (>= 2)")
-    length = float(np.sum(np.linalg.norm(np.diff(cycle.states * scale, axis=0), axis=1)))
-    return scale * (mean_spacing * (n_pe - 1) / length)
+    return scale * (mean_spacing * (n_pe - 1) / cycle_length(cycle, scale))
+
+
+def cycle_length(cycle: Cycle, scale: np.ndarray) -> float:
+    """Length of the recorded stride in the scaled space (M = diag(scale))."""
+    return float(np.sum(np.linalg.norm(np.diff(cycle.states * np.asarray(scale), axis=0),
+                                       axis=1)))
 
 
 def manifold_spacing(params: manifold.ManifoldParams) -> float:
@@ -238,8 +243,8 @@ def _fit(walker, policy, params, cycle, scale, sigma, options, rng, iteration, i
 
 def build_ring(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any, *,
                incline: float, scale: np.ndarray | None = None, sigma: float | None = None,
-               options: RingOptions = RingOptions(), seed: int = 0,
-               iteration: int = 0) -> Ring:
+               spacing: float | None = None, options: RingOptions = RingOptions(),
+               seed: int = 0, iteration: int = 0) -> Ring:
     """The first ring: approximate a stable controller along its limit cycle (Sec. III-A).
 
     Runs the controller until transients die out, records one stride, places
@@ -247,10 +252,19 @@ def build_ring(walker: base.Walker, policy: simulate.Policy, params: Any, x0: An
     (unless given) and fits the gains by least squares on samples from the original
     controller on and around the cycle. ``report['fit_*']`` is the action error on the
     cycle (zero, to round-off, for the compass gait's zero policy).
+
+    ``spacing`` (with a given ``scale``) replaces ``options.n_pe`` by the number of PEs
+    that puts consecutive centers this far apart on average along the recorded stride:
+    a ring on another incline, composable with the first (same M and sigma) and as dense.
     """
-    if options.n_pe < 3:
+    if spacing is not None and scale is None:
+        raise InputError("build_ring: spacing needs the scale M it is measured in")
+    if spacing is None and options.n_pe < 3:
         raise InputError(f"a ring needs at least 3 PEs, got {options.n_pe}")
     cycle = record_cycle(walker, policy, params, x0, incline=incline, options=options)
+    if spacing is not None:
+        n_pe = max(3, int(round(cycle_length(cycle, scale) / spacing)) + 1)
+        options = dataclasses.replace(options, n_pe=n_pe)
     if scale is None:
         scale = default_scale(cycle, options.n_pe, options.mean_spacing)
     scale = np.asarray(scale, dtype=float)

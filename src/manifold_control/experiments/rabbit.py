@@ -21,17 +21,23 @@ Protocol (every number a configuration default, :class:`RabbitConfig`):
    walker cannot settle, the run stops there and the summary says so.
 3. **Margins (Fig. 4) and Floquet multipliers** of the HZD controller, the initial ring
    and every iteration: the 10 s test on slopes, grid plus bisection.
-4. **Composite (Fig. 3).** Three rings are composed: the triple whose margins together
-   cover the most of the rough terrain's incline range (ties: the widest union), i.e.
-   chosen from the margins alone. It walks blind over the rough terrain from -0.05 to
-   +0.15 rad (``start=0``, waypoints +0.15, -0.05, 0, tiles 0.025 rad apart).
-5. **Beyond the paper.** The HZD controller, the initial ring, every iteration and the
-   composite walk 30 seeded random terrains of that kind.
+4. **Composite (Fig. 3).** Beyond the paper, an *anchor* ring approximates the HZD
+   controller on the terrain's lowest incline (-0.05), with the initial ring's M, sigma
+   and PE spacing: no ring shaped uphill from 0 rad walks the terrain's descent (they walk
+   backwards below -0.03), and the anchor does. The composite is the anchor plus the
+   iteration (of the last 8) whose composite with it walks 10 s on the most of the
+   terrain's tile inclines, -0.05 to +0.15 by 0.025 (ties: the later). Without
+   the anchor (``anchor_incline=None``) it is the paper's: three iterations, the triple
+   whose margins together cover the most of the terrain's incline range (ties: the widest
+   union). It walks blind over the rough terrain from -0.05 to +0.15 rad (``start=0``,
+   waypoints +0.15, -0.05, 0, tiles 0.025 rad apart).
+5. **Beyond the paper.** The HZD controller, the initial ring, every iteration, the
+   anchor and the composite walk 30 seeded random terrains of that kind.
 
-A run writes ``DIR/config.json``, ``DIR/rings/iter_XX.npz``, ``DIR/measurements/*.json``,
-``DIR/composite.npz``, ``DIR/trials.json``, ``DIR/summary.json``, figures, a GIF and
-``DIR/log.txt``; every piece is written atomically when done, and a second run on the
-same DIR computes only what is missing.
+A run writes ``DIR/config.json``, ``DIR/rings/iter_XX.npz``, ``DIR/rings/anchor.npz``,
+``DIR/measurements/*.json``, ``DIR/composite.npz``, ``DIR/trials.json``,
+``DIR/summary.json``, figures, a GIF and ``DIR/log.txt``; every piece is written
+atomically when done, and a second run on the same DIR computes only what is missing.
 
 Every simulation of the run uses RK4 at ``dt = 2 ms``; the gradients are exact for that
 discrete rollout (:mod:`manifold_control.learning.pathwise`).
@@ -47,7 +53,9 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
+from manifold_control import simulate
 from manifold_control import terrain as terrain_mod
+from manifold_control.analysis import margins
 from manifold_control.control import files, hzd, manifold
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import config as config_mod
@@ -101,7 +109,24 @@ class RabbitConfig:
     margin_step: float = 0.05  #: grid of the margins (then bisection to 0.05/64)
     margin_refine_rounds: int = 2  #: bisection rounds at each end of the margins
     margin_refine_points: int = 7  #: inclines walked together in each round
-    composite_rings: int = 3
+    composite_rings: int = 3  #: without an anchor: rings composed, chosen from the margins
+    #: the anchor: a second ring fitted to the HZD controller on this incline (the rough
+    #: terrain's lowest), with the initial ring's M, sigma and PE spacing; with it the
+    #: composite is the anchor plus one iteration, the one whose composite with the
+    #: anchor walks 10 s on the most of the terrain's tile inclines (ties: the later
+    #: iteration; :func:`_anchor_partner`). ``None``: the paper's composite of
+    #: ``composite_rings`` iterations chosen from the margins (:func:`choose_composite`).
+    #: Why: the initial ring (at 0 rad) walks only down to -0.03 (walks backwards below),
+    #: shaping uphill raises that, and no iteration can take the terrain's descent; the
+    #: anchor walks -0.12 ... +0.10 (grid, u_max 600 run). Composites of that run on 10
+    #: rough terrains: anchor alone 7/10; with iteration 17 10/10, 16 0/10, 14 0/10, 6
+    #: 6/10, 0 2/10; with 0 + 17 8/10, 6 + 17 0/10, 9 + 17 0/10. Every 0/10 composite
+    #: walks backwards on flat ground, which the partner test catches
+    anchor_incline: float | None = -0.05
+    #: the anchor's partner is sought among the last this many iterations (``None``: all);
+    #: each candidate costs one 10 s walk of the anchor+ring composite on every tile
+    #: incline (~1 min at 1,130 PEs on 2 cores)
+    partner_candidates: int | None = 8
     trials: RabbitTrialConfig = RabbitTrialConfig()
 
     @staticmethod
@@ -116,8 +141,12 @@ class RabbitConfig:
             iterations=2, horizon=0.7, gradient_method="forward",
             margin_span=(-0.05, 0.05), margin_step=0.05,
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
+            anchor_incline=-0.025,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
                                      max_length=0.5))
+
+
+ANCHOR = "anchor"
 
 
 def _name(k: int) -> str:
@@ -168,6 +197,65 @@ def _initial_ring(r: _Run) -> ring_mod.Ring:
                                    seed=r.config.seed)
         r.save_ring(_name(0), ring)
     return ring
+
+
+def _anchor_ring(r: _Run, start: ring_mod.Ring) -> ring_mod.Ring | None:
+    """The HZD controller approximated on ``config.anchor_incline`` (None when off), with
+    the initial ring's M and sigma and as many PEs as keep its mean spacing."""
+    cfg = r.config
+    if cfg.anchor_incline is None:
+        return None
+    ring = r.load_ring(ANCHOR)
+    if ring is None:
+        ring = ring_mod.build_ring(r.walker, r.hzd_policy, r.hzd_params, r.hzd_x0,
+                                   incline=cfg.anchor_incline,
+                                   scale=np.asarray(start.params.scale),
+                                   sigma=float(start.params.sigma),
+                                   spacing=ring_mod.manifold_spacing(start.params),
+                                   options=cfg.ring, seed=cfg.seed)
+        r.save_ring(ANCHOR, ring, role="anchor")
+    return ring
+
+
+def _flat_start(rings: list[ring_mod.Ring]) -> ring_mod.Ring:
+    """The ring whose start state a composite of ``rings`` starts from: the one trained
+    nearest incline 0 (the flat run-up of a terrain)."""
+    return min(rings, key=lambda ring: abs(ring.incline))
+
+
+def _anchor_partner(r: _Run, rings: list[tuple[str, ring_mod.Ring]],
+                    anchor: ring_mod.Ring) -> tuple[str, dict]:
+    """The iteration composed with the anchor, and every candidate's test.
+
+    Each candidate composite (the anchor plus one of the last ``partner_candidates``
+    iterations) walks 10 s from its start state on every tile incline of the rough
+    terrain (``low`` to ``high`` by ``step``); the one that keeps walking on the most of
+    them wins, ties going to the later iteration. Each candidate's outcomes are cached in
+    ``measurements/partners/``.
+    """
+    cfg, t = r.config, r.config.trials
+    grid = np.round(np.arange(t.low, t.high + t.step / 2, t.step), 12)
+    anchor_file = files.load_controller(r.path("rings", f"{ANCHOR}.npz"))
+
+    def test(name: str, ring: ring_mod.Ring) -> dict:
+        comp = files.compose([anchor_file, files.load_controller(r.path("rings", f"{name}.npz"))])
+        start = _flat_start([anchor, ring]).start_state
+        codes = margins.walk_inclines(r.walker, manifold.action, comp.params, start, grid,
+                                      options=simulate.SimOptions(dt=cfg.dt))
+        outcomes = [simulate.outcome_name(c) for c in codes]
+        return {"inclines": grid.tolist(), "outcomes": outcomes,
+                "walks": outcomes.count("success")}
+
+    if cfg.partner_candidates is not None:
+        rings = rings[-cfg.partner_candidates:]
+    tested = {}
+    with r.bar(len(rings), "composite candidates") as bar:
+        for name, ring in rings:
+            tested[name] = r.cached_json(os.path.join("measurements", "partners", f"{name}.json"),
+                                         lambda name=name, ring=ring: test(name, ring))
+            bar.update(1)
+    best = max(rings, key=lambda nr: (tested[nr[0]]["walks"], nr[1].iteration))
+    return best[0], tested
 
 
 def _measure(r: _Run, name: str, policy, params, x0, incline: float, extra: dict, *,
@@ -231,6 +319,7 @@ def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = Tru
     r.log("run started")
     with r.timed("initial_ring"):
         start = _initial_ring(r)
+        anchor = _anchor_ring(r, start)
     with r.timed("shaping"):
         inclines = [config.start_incline + config.incline_step * k
                     for k in range(1, config.iterations + 1)]
@@ -251,33 +340,49 @@ def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = Tru
                                          ring.start_state, ring.incline,
                                          {"iteration": ring.iteration, "controller": "ring"}))
                 bar.update(1)
+            anchor_m = None
+            if anchor is not None:
+                anchor_m = _measure(r, ANCHOR, manifold.action, anchor.params,
+                                    anchor.start_state, anchor.incline,
+                                    {"iteration": None, "controller": "anchor"})
     with r.timed("composite"):
-        chosen = choose_composite(measured[1:], config.trials.low, config.trials.high,
-                                  config.composite_rings)
-        by_name = dict(rings)
+        by_name, candidates = dict(rings), None
+        if anchor is None:
+            chosen = choose_composite(measured[1:], config.trials.low, config.trials.high,
+                                      config.composite_rings)
+            rule = "the rings whose 10 s margins together cover most of the rough terrain's " \
+                   "incline range"
+        else:
+            partner, candidates = _anchor_partner(r, rings, anchor)
+            chosen = sorted([ANCHOR, partner])
+            by_name[ANCHOR] = anchor
+            rule = "the anchor (HZD on the terrain's lowest incline) and the iteration whose " \
+                   "composite with it walks 10 s on the most of the terrain's tile inclines " \
+                   "(ties: the later iteration)"
         stored = [files.load_controller(r.path("rings", f"{n}.npz")) for n in chosen]
         comp = files.compose(stored)
-        comp_start = min((by_name[n] for n in chosen),
-                         key=lambda ring: abs(ring.incline))
+        comp_start = _flat_start([by_name[n] for n in chosen])
         comp = files.save_controller(
             r.path("composite.npz"), comp.params, walker="rabbit", kind="composite",
             rings=comp.rings, ring_id=comp.ring_id,
             info={"start_state": [float(v) for v in comp_start.start_state],
                   "incline": comp_start.incline, "chosen": chosen,
-                  "choice_rule": "the rings whose 10 s margins together cover most of the "
-                                 "rough terrain's incline range",
+                  "choice_rule": rule,
                   "start_state_rule": "start state of the chosen ring trained nearest "
                                       "incline 0 (the flat run-up)"})
         comp_measure = _measure(r, "composite", manifold.action, comp.params,
                                 comp_start.start_state, comp_start.incline,
                                 {"iteration": None, "controller": "composite",
                                  "rings": chosen}, floquet=False)
+    singles = rings + ([(ANCHOR, anchor)] if anchor is not None else [])
     with r.timed("rough_terrain"):
-        trials, walk = _trials(r, rings, comp, comp_start.start_state)
+        trials, walk = _trials(r, singles, comp, comp_start.start_state)
     with r.timed("figures"):
-        figures_written = _figures(r, rings, measured, comp, comp_start.start_state, walk)
+        figures_written = _figures(r, rings, measured + ([anchor_m] if anchor_m else []),
+                                   comp, comp_start.start_state, walk)
     summary = _summary(r, rings, measured, chosen, comp, comp_measure, trials,
-                       figures_written, branch.stopped, time.perf_counter() - t_start)
+                       figures_written, branch.stopped, time.perf_counter() - t_start,
+                       anchor_m, candidates)
     terrain_mod.write_json_atomic(r.path("summary.json"), summary)
     r.log("run finished")
     return summary
@@ -326,12 +431,14 @@ def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
         title=f"RABBIT, composite of {len(comp.rings)} rings on rough terrain "
               f"({cfg.trials.low:+.2f} to {cfg.trials.high:+.2f} rad), blind: {walk.outcome}"))
     out.append(animate.walk_gif(walk, r.path("rough_terrain.gif"), speedup=2.0))
-    entries = [{"label": "HZD" if m["controller"] == "hzd" else str(m["iteration"]),
+    labels = {"hzd": "HZD", "anchor": "anchor"}
+    entries = [{"label": labels.get(m["controller"], str(m["iteration"])),
                 "incline": m["incline"], "lower": m["margins"]["lower"],
                 "upper": m["margins"]["upper"]} for m in measured]
     out.append(figures.margins_plot(entries, r.path("fig4_margins.png"),
                                     title="RABBIT: 10 s stability margins per iteration",
-                                    xlabel="iteration (HZD = the original controller)"))
+                                    xlabel="iteration (HZD = the original controller; "
+                                           "anchor = HZD's ring on the lowest incline)"))
     picks = sorted({0, len(rings) // 3, 2 * len(rings) // 3, len(rings) - 1})
     out.append(figures.manifold_projections(
         [rings[k][1] for k in picks],
@@ -347,7 +454,7 @@ def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
 
 
 def _summary(r, rings, measured, chosen, comp, comp_measure, trials, figures_written,
-             stopped, wall) -> dict:
+             stopped, wall, anchor_m, candidates) -> dict:
     hzd_m = measured[0]
     ring0 = rings[0][1]
     iterations = []
@@ -386,7 +493,13 @@ def _summary(r, rings, measured, chosen, comp, comp_measure, trials, figures_wri
             it["value_after_step"] is None or it["value_after_step"] > it["value"]
             for it in iterations[1:]),
         "shaping_stopped": stopped,
+        "anchor": None if anchor_m is None else {
+            k: anchor_m.get(k) for k in ("incline", "margins", "multipliers", "stable", "cost",
+                                         "speed")} | {"file": f"rings/{ANCHOR}.npz"},
         "composite": {"rings": chosen, "n_pe": int(comp.params.centers.shape[0]),
+                      "rule": comp.metadata["info"]["choice_rule"],
+                      "candidates": None if candidates is None else {
+                          name: c["walks"] for name, c in candidates.items()},
                       "margins": comp_measure["margins"],
                       "multipliers": comp_measure.get("multipliers")},
         "rough_terrain": trials["showcase"],
