@@ -139,12 +139,13 @@ def _shape_branch(run: _Run, start: ring_mod.Ring, branch: str, branch_id: int, 
                   iterations: int) -> tuple[list[tuple[str, ring_mod.Ring]], str | None]:
     cfg = run.config
     inclines = [cfg.start_incline + step * k for k in range(1, iterations + 1)]
+    stop = run.stop_record(branch)
     with run.bar(iterations, f"shaping {branch}") as bar:
         result = shaping.shape(
             run.walker, start, inclines, run.improve(branch_id), options=cfg.ring,
             load=lambda k: run.load_ring(_ring_name(branch, k)),
             save=lambda k, r: run.save_ring(_ring_name(branch, k), r, branch=branch),
-            progress=bar)
+            progress=bar, load_stop=stop[0], save_stop=stop[1])
     if result.stopped:
         run.log(f"branch {branch} stopped: {result.stopped}")
     named = [(_ring_name(branch, k), r) for k, r in enumerate(result.rings) if k > 0]

@@ -324,10 +324,12 @@ def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = Tru
         inclines = [config.start_incline + config.incline_step * k
                     for k in range(1, config.iterations + 1)]
         with r.bar(config.iterations, "shaping (pathwise gradient)") as bar:
+            load_stop, save_stop = r.stop_record("shaping")
             branch = shaping.shape(r.walker, start, inclines, r.improve, options=config.ring,
                                    load=lambda k: r.load_ring(_name(k)),
                                    save=lambda k, ring: r.save_ring(_name(k), ring),
-                                   progress=bar, retries=0)
+                                   progress=bar, retries=0, load_stop=load_stop,
+                                   save_stop=save_stop)
     if branch.stopped:
         r.log(f"shaping stopped: {branch.stopped}")
     rings = [(_name(k), ring) for k, ring in enumerate(branch.rings)]

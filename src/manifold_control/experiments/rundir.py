@@ -99,6 +99,20 @@ class RunDir:
             info=ring.info())
         self.log(f"ring {name}: incline {ring.incline:+.4f} " + json.dumps(ring.report))
 
+    def stop_record(self, branch: str) -> tuple[Callable[[], str | None],
+                                                Callable[[str], None]]:
+        """``(load_stop, save_stop)`` for :func:`shaping.shape`: why the shaping branch
+        ``branch`` stopped, kept in ``rings/BRANCH_stopped.json``."""
+        path = self.path("rings", f"{branch}_stopped.json")
+
+        def load() -> str | None:
+            return config_mod.load_json(path)["stopped"] if os.path.exists(path) else None
+
+        def save(why: str) -> None:
+            terrain_mod.write_json_atomic(path, {"stopped": why})
+
+        return load, save
+
     def load_ring(self, name: str) -> ring_mod.Ring | None:
         """The ring ``rings/NAME.npz`` of a previous run, or ``None``."""
         path = self.path("rings", f"{name}.npz")

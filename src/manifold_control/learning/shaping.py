@@ -39,24 +39,32 @@ def shape(walker: base.Walker, start: ring_mod.Ring, inclines: list[float], impr
           options: ring_mod.RingOptions = ring_mod.RingOptions(),
           load: Callable[[int], ring_mod.Ring | None] = lambda k: None,
           save: Callable[[int, ring_mod.Ring], None] = lambda k, r: None,
-          progress: Any = None, first_iteration: int = 1, retries: int = 2) -> Branch:
+          progress: Any = None, first_iteration: int = 1, retries: int = 2,
+          load_stop: Callable[[], str | None] = lambda: None,
+          save_stop: Callable[[str], None] = lambda why: None) -> Branch:
     """Run ``len(inclines)`` shaping iterations from ``start``.
 
     Iteration k (numbered from ``first_iteration``) improves the previous ring on
     ``inclines[k]`` and relocates the manifold there. When the walker cannot settle on
     the new incline with the improved gains, the learner goes on from those gains (up to
     ``retries`` more times); if it still cannot, the branch stops and
-    :attr:`Branch.stopped` says why.
+    :attr:`Branch.stopped` says why, and ``save_stop`` is told. A resumed run asks
+    ``load_stop`` at the first iteration it has no ring for: a recorded stop ends the
+    branch there again without repeating the failed iteration (it is deterministic).
     """
     branch = Branch([start])
     for j, incline in enumerate(inclines):
         k = first_iteration + j
         done = load(k)
         if done is None:
+            branch.stopped = load_stop()
+            if branch.stopped is not None:
+                break
             done, why = _iterate(walker, branch.rings[-1], incline, k, improve, options,
                                  retries)
             if done is None:
                 branch.stopped = f"iteration {k} on incline {incline:+.4f}: {why}"
+                save_stop(branch.stopped)
                 break
             save(k, done)
         branch.rings.append(done)

@@ -1,0 +1,37 @@
+"""The shaping loop: a branch that cannot settle stops, and a resumed run does not retry."""
+
+import numpy as np
+import pytest
+
+from manifold_control import simulate
+from manifold_control.control import ring as ring_mod
+from manifold_control.learning import shaping
+
+OPTS = ring_mod.RingOptions(n_pe=10, samples_per_pe=4, settle_strides=10, settle_tol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def start(compass):
+    return ring_mod.build_ring(compass, simulate.ZeroPolicy(1), None, compass.default_state(),
+                               incline=-0.05, options=OPTS)
+
+
+def test_a_stopped_branch_is_recorded_and_not_retried_on_resume(compass, start):
+    calls, stops = [], []
+
+    def improve(ring, incline, k):
+        calls.append(k)
+        # a large constant hip torque: the walker falls and cannot settle
+        gains = np.zeros_like(np.asarray(ring.params.gains))
+        gains[:, 0, :] = 50.0
+        return gains, {}
+
+    branch = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS, retries=1,
+                           save_stop=stops.append)
+    assert calls == [1, 1]  # one retry, then the branch stops at iteration 1
+    assert branch.stopped is not None and branch.stopped.startswith("iteration 1 ")
+    assert stops == [branch.stopped] and len(branch.rings) == 1
+    calls.clear()
+    again = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS,
+                          load_stop=lambda: stops[0])
+    assert calls == [] and again.stopped == branch.stopped and len(again.rings) == 1
