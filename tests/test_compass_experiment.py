@@ -45,6 +45,11 @@ def test_quick_run_writes_every_file(quick_run):
             assert m["lower"] <= ring["incline"] <= m["upper"]
     assert set(on_disk["wall_s"]) >= {"shaping", "measure", "rough_terrain", "total"}
     assert {"composite", "passive", "ring_start"} <= set(on_disk["rough_terrain_stats"])
+    # the initial ring is the zero policy exactly, so it walks as the passive walker does
+    ring0 = files.load_controller(os.path.join(out, "rings", "ring_start.npz"))
+    assert not np.any(np.asarray(ring0.params.gains))
+    stats = on_disk["rough_terrain_stats"]
+    assert stats["passive"] == stats["ring_start"]
 
 
 def test_resume_reaches_the_same_result(quick_run, tmp_path):

@@ -249,18 +249,24 @@ def _trials(r: _Run, rings, comp, comp_start) -> tuple[dict, walking.WalkResult 
     walk = walking.walk(r.walker, manifold.action, comp.params, comp_start, showcase,
                         dt=cfg.dt, name="composite")
     stats = {}
-    with r.bar(len(rings) + 2, "rough-terrain trials") as bar:
+    with r.bar(len(rings) + 1, "rough-terrain trials") as bar:
         stats["composite"] = walking.walk_many(r.walker, manifold.action, comp.params,
                                                comp_start, grounds, dt=cfg.dt)
         bar.update(1)
-        passive = rings[0][1]
-        stats["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
-                                             passive.start_state, grounds, dt=cfg.dt)
-        bar.update(1)
+        singles = {}
         for name, ring in rings:
-            stats[name] = walking.walk_many(r.walker, manifold.action, ring.params,
-                                            ring.start_state, grounds, dt=cfg.dt)
+            singles[name] = walking.walk_many(r.walker, manifold.action, ring.params,
+                                              ring.start_state, grounds, dt=cfg.dt)
             bar.update(1)
+        passive = rings[0][1]
+        if np.any(np.asarray(passive.params.gains)):
+            stats["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
+                                                 passive.start_state, grounds, dt=cfg.dt)
+        else:
+            # the initial ring's gains are all zero: it is the zero policy exactly, so the
+            # passive walker's walks are its walks (and cost no second compilation)
+            stats["passive"] = singles[rings[0][0]]
+        stats.update(singles)
     data = {"showcase": {"seed": cfg.trials.showcase_seed, **walk.summary()},
             "terrains": {"n": len(grounds), "first_seed": cfg.trials.first_seed,
                          "extreme": cfg.trials.extreme, "step": cfg.trials.step},
