@@ -34,11 +34,11 @@ def test_quick_run_writes_every_file(quick_run):
         "iter_00.json", "iter_01.json", "iter_02.json"]
     comp = files.load_controller(os.path.join(out, "composite.npz"), walker="rabbit")
     anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
-    # the composite is the anchor and the iteration that walks the most tile inclines
-    # with it (ties: the later one)
+    # the composite is the anchor and the iteration that crosses the most validation
+    # terrains with it (ties: the later one)
     assert comp.kind == "composite" and len(comp.rings) == 2
-    walks = summary["composite"]["candidates"]
-    best = max(sorted(walks), key=lambda name: (walks[name], name))
+    crossed = summary["composite"]["candidates"]
+    best = max(sorted(crossed), key=lambda name: (crossed[name], name))
     assert summary["composite"]["rings"] == ["anchor", best]
     assert comp.params.centers.shape == (anchor.params.centers.shape[0] + 40, 10)
     on_disk = json.load(open(os.path.join(out, "summary.json")))

@@ -25,8 +25,8 @@ Protocol (every number a configuration default, :class:`RabbitConfig`):
    controller on the terrain's lowest incline (-0.05), with the initial ring's M, sigma
    and PE spacing: no ring shaped uphill from 0 rad walks the terrain's descent (they walk
    backwards below -0.03), and the anchor does. The composite is the anchor plus the
-   iteration (of the last 8) whose composite with it walks 10 s on the most of the
-   terrain's tile inclines, -0.05 to +0.15 by 0.025 (ties: the later). Without
+   iteration (of the last 8) whose composite with it crosses the most of 5 validation
+   terrains, seeds apart from the trials' (ties: the later). Without
    the anchor (``anchor_incline=None``) it is the paper's: three iterations, the triple
    whose margins together cover the most of the terrain's incline range (ties: the widest
    union). It walks blind over the rough terrain from -0.05 to +0.15 rad (``start=0``,
@@ -53,9 +53,7 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 import numpy as np
 
-from manifold_control import simulate
 from manifold_control import terrain as terrain_mod
-from manifold_control.analysis import margins
 from manifold_control.control import files, hzd, manifold
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import config as config_mod
@@ -75,6 +73,10 @@ class RabbitTrialConfig:
     step: float = 0.025
     min_length: float = 0.4
     max_length: float = 1.2
+    #: validation terrains (other seeds than the trials' and the showcase's) on which the
+    #: anchor's partner is chosen
+    validation: int = 5
+    validation_first_seed: int = 3000
 
     def terrain(self, seed: int) -> terrain_mod.TileTerrain:
         return terrain_mod.rough(seed, start=0.0, extreme=self.high, step=self.step,
@@ -113,19 +115,19 @@ class RabbitConfig:
     #: the anchor: a second ring fitted to the HZD controller on this incline (the rough
     #: terrain's lowest), with the initial ring's M, sigma and PE spacing; with it the
     #: composite is the anchor plus one iteration, the one whose composite with the
-    #: anchor walks 10 s on the most of the terrain's tile inclines (ties: the later
-    #: iteration; :func:`_anchor_partner`). ``None``: the paper's composite of
-    #: ``composite_rings`` iterations chosen from the margins (:func:`choose_composite`).
-    #: Why: the initial ring (at 0 rad) walks only down to -0.03 (walks backwards below),
-    #: shaping uphill raises that, and no iteration can take the terrain's descent; the
-    #: anchor walks -0.12 ... +0.10 (grid, u_max 600 run). Composites of that run on 10
-    #: rough terrains: anchor alone 7/10; with iteration 17 10/10, 16 0/10, 14 0/10, 6
-    #: 6/10, 0 2/10; with 0 + 17 8/10, 6 + 17 0/10, 9 + 17 0/10. Every 0/10 composite
-    #: walks backwards on flat ground, which the partner test catches
+    #: anchor crosses the most validation terrains (``trials.validation``, seeds apart
+    #: from the trials'; ties: the later iteration; :func:`_anchor_partner`). ``None``:
+    #: the paper's composite of ``composite_rings`` iterations chosen from the margins
+    #: (:func:`choose_composite`). Why: the initial ring (at 0 rad) walks only down to
+    #: -0.028 (walks backwards below), shaping uphill raises that, and no iteration can
+    #: take the terrain's descent; the anchor walks -0.171 ... +0.126. On the u_max = 600
+    #: run, over the 30 trial terrains: anchor alone 33%, anchor + iteration 17 100%,
+    #: anchor + 18 43%, anchor + 0 + 17 63%; the composite's own margins and 10 s walks on
+    #: the tile inclines do not tell these apart (17 and 18 both walk 6 of the 9)
     anchor_incline: float | None = -0.05
     #: the anchor's partner is sought among the last this many iterations (``None``: all);
-    #: each candidate costs one 10 s walk of the anchor+ring composite on every tile
-    #: incline (~1 min at 1,130 PEs on 2 cores)
+    #: each candidate costs one walk of the anchor+ring composite over the validation
+    #: terrains (~1 min for 5 at 1,130 PEs on 2 cores)
     partner_candidates: int | None = 8
     trials: RabbitTrialConfig = RabbitTrialConfig()
 
@@ -143,7 +145,7 @@ class RabbitConfig:
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
             anchor_incline=-0.025,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
-                                     max_length=0.5))
+                                     max_length=0.5, validation=1))
 
 
 ANCHOR = "anchor"
@@ -228,23 +230,22 @@ def _anchor_partner(r: _Run, rings: list[tuple[str, ring_mod.Ring]],
     """The iteration composed with the anchor, and every candidate's test.
 
     Each candidate composite (the anchor plus one of the last ``partner_candidates``
-    iterations) walks 10 s from its start state on every tile incline of the rough
-    terrain (``low`` to ``high`` by ``step``); the one that keeps walking on the most of
-    them wins, ties going to the later iteration. Each candidate's outcomes are cached in
-    ``measurements/partners/``.
+    iterations) walks blind over the validation terrains (``trials.validation`` of them,
+    seeds from ``trials.validation_first_seed``: none is a trial terrain); the one that
+    crosses the most wins, ties going to the later iteration. Each candidate's result is
+    cached in ``measurements/partners/``.
     """
     cfg, t = r.config, r.config.trials
-    grid = np.round(np.arange(t.low, t.high + t.step / 2, t.step), 12)
+    grounds = [t.terrain(t.validation_first_seed + i) for i in range(t.validation)]
     anchor_file = files.load_controller(r.path("rings", f"{ANCHOR}.npz"))
 
     def test(name: str, ring: ring_mod.Ring) -> dict:
         comp = files.compose([anchor_file, files.load_controller(r.path("rings", f"{name}.npz"))])
         start = _flat_start([anchor, ring]).start_state
-        codes = margins.walk_inclines(r.walker, manifold.action, comp.params, start, grid,
-                                      options=simulate.SimOptions(dt=cfg.dt))
-        outcomes = [simulate.outcome_name(c) for c in codes]
-        return {"inclines": grid.tolist(), "outcomes": outcomes,
-                "walks": outcomes.count("success")}
+        stats = walking.walk_many(r.walker, manifold.action, comp.params, start, grounds,
+                                  dt=cfg.dt)
+        return {**stats, "crossed": stats["outcomes"].get("success", 0),
+                "first_seed": t.validation_first_seed}
 
     if cfg.partner_candidates is not None:
         rings = rings[-cfg.partner_candidates:]
@@ -254,7 +255,7 @@ def _anchor_partner(r: _Run, rings: list[tuple[str, ring_mod.Ring]],
             tested[name] = r.cached_json(os.path.join("measurements", "partners", f"{name}.json"),
                                          lambda name=name, ring=ring: test(name, ring))
             bar.update(1)
-    best = max(rings, key=lambda nr: (tested[nr[0]]["walks"], nr[1].iteration))
+    best = max(rings, key=lambda nr: (tested[nr[0]]["crossed"], nr[1].iteration))
     return best[0], tested
 
 
@@ -359,8 +360,8 @@ def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = Tru
             chosen = sorted([ANCHOR, partner])
             by_name[ANCHOR] = anchor
             rule = "the anchor (HZD on the terrain's lowest incline) and the iteration whose " \
-                   "composite with it walks 10 s on the most of the terrain's tile inclines " \
-                   "(ties: the later iteration)"
+                   "composite with it crosses the most validation terrains (ties: the later " \
+                   "iteration)"
         stored = [files.load_controller(r.path("rings", f"{n}.npz")) for n in chosen]
         comp = files.compose(stored)
         comp_start = _flat_start([by_name[n] for n in chosen])
@@ -501,7 +502,7 @@ def _summary(r, rings, measured, chosen, comp, comp_measure, trials, figures_wri
         "composite": {"rings": chosen, "n_pe": int(comp.params.centers.shape[0]),
                       "rule": comp.metadata["info"]["choice_rule"],
                       "candidates": None if candidates is None else {
-                          name: c["walks"] for name, c in candidates.items()},
+                          name: c["crossed"] for name, c in candidates.items()},
                       "margins": comp_measure["margins"],
                       "multipliers": comp_measure.get("multipliers")},
         "rough_terrain": trials["showcase"],
