@@ -30,8 +30,9 @@ def test_quick_run_writes_every_file(quick_run):
     assert sorted(os.listdir(os.path.join(out, "measurements"))) == [
         "anchor.json", "composite.json", "hzd.json", "iter_00.json", "iter_01.json",
         "iter_02.json", "partners"]
+    # the quick run tries the last 2 iterations as the anchor's partner
     assert sorted(os.listdir(os.path.join(out, "measurements", "partners"))) == [
-        "iter_00.json", "iter_01.json", "iter_02.json"]
+        "iter_01.json", "iter_02.json"]
     comp = files.load_controller(os.path.join(out, "composite.npz"), walker="rabbit")
     anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
     # the composite is the anchor and the iteration that crosses the most validation

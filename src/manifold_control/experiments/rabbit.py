@@ -143,7 +143,7 @@ class RabbitConfig:
             iterations=2, horizon=0.7, gradient_method="forward",
             margin_span=(-0.05, 0.05), margin_step=0.05,
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
-            anchor_incline=-0.025,
+            anchor_incline=-0.025, partner_candidates=2,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
                                      max_length=0.5, validation=1))
 
