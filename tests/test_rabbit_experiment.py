@@ -34,14 +34,13 @@ def test_quick_run_writes_every_file(quick_run):
     assert sorted(os.listdir(os.path.join(out, "measurements", "partners"))) == [
         "iter_01.json", "iter_02.json"]
     comp = files.load_controller(os.path.join(out, "composite.npz"), walker="rabbit")
-    anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
     # the composite is the anchor and the iteration that crosses the most validation
     # terrains with it (ties: the later one)
     assert comp.kind == "composite" and len(comp.rings) == 2
     crossed = summary["composite"]["candidates"]
     best = max(sorted(crossed), key=lambda name: (crossed[name], name))
     assert summary["composite"]["rings"] == ["anchor", best]
-    assert comp.params.centers.shape == (anchor.params.centers.shape[0] + 40, 10)
+    assert comp.params.centers.shape == (2 * 40, 10)
     on_disk = json.load(open(os.path.join(out, "summary.json")))
     assert on_disk["composite"]["rings"] == summary["composite"]["rings"]
     assert set(on_disk["rough_terrain_stats"]) == {"anchor", "composite", "hzd", "iter_00",
@@ -66,11 +65,11 @@ def test_the_anchor_is_the_hzd_controller_on_the_lowest_incline(quick_run):
     ring0 = files.load_controller(os.path.join(out, "rings", "iter_00.npz"), walker="rabbit")
     anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
     assert summary["anchor"]["incline"] == rabbit.RabbitConfig.quick().anchor_incline
-    # composable with the initial ring (same M and sigma) and as dense
+    # composable with the initial ring (same M and sigma); the quick run fixes its PE
+    # count (the default keeps the initial ring's spacing: tests/test_ring.py)
     assert (anchor.params.scale == ring0.params.scale).all()
     assert float(anchor.params.sigma) == float(ring0.params.sigma)
-    assert anchor.metadata["info"]["mean_spacing"] == pytest.approx(
-        summary["initial_ring"]["mean_spacing"], rel=0.05)
+    assert anchor.params.centers.shape == (40, 10)
     # it walks on its own incline, and approximates the HZD torques there (40 PEs at
     # spacing 0.3 are coarse: 26% rms along the cycle)
     assert summary["anchor"]["margins"]["lower"] is not None

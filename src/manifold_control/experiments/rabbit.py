@@ -45,6 +45,7 @@ discrete rollout (:mod:`manifold_control.learning.pathwise`).
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 import time
@@ -125,6 +126,8 @@ class RabbitConfig:
     #: anchor + 18 43%, anchor + 0 + 17 63%; the composite's own margins and 10 s walks on
     #: the tile inclines do not tell these apart (17 and 18 both walk 6 of the 9)
     anchor_incline: float | None = -0.05
+    #: PEs of the anchor; ``None``: as many as keep the initial ring's mean spacing
+    anchor_pe: int | None = None
     #: the anchor's partner is sought among the last this many iterations (``None``: all);
     #: each candidate costs one walk of the anchor+ring composite over the validation
     #: terrains (~1 min for 5 at 1,130 PEs on 2 cores)
@@ -143,7 +146,8 @@ class RabbitConfig:
             iterations=2, horizon=0.7, gradient_method="forward",
             margin_span=(-0.05, 0.05), margin_step=0.05,
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
-            anchor_incline=-0.025, partner_candidates=2,
+            # the anchor as many PEs as the rings: it reuses their compiled programs
+            anchor_incline=-0.025, anchor_pe=40, partner_candidates=2,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
                                      max_length=0.5, validation=1))
 
@@ -203,7 +207,8 @@ def _initial_ring(r: _Run) -> ring_mod.Ring:
 
 def _anchor_ring(r: _Run, start: ring_mod.Ring) -> ring_mod.Ring | None:
     """The HZD controller approximated on ``config.anchor_incline`` (None when off), with
-    the initial ring's M and sigma and as many PEs as keep its mean spacing."""
+    the initial ring's M and sigma and as many PEs as keep its mean spacing (or
+    ``config.anchor_pe``)."""
     cfg = r.config
     if cfg.anchor_incline is None:
         return None
@@ -213,8 +218,11 @@ def _anchor_ring(r: _Run, start: ring_mod.Ring) -> ring_mod.Ring | None:
                                    incline=cfg.anchor_incline,
                                    scale=np.asarray(start.params.scale),
                                    sigma=float(start.params.sigma),
-                                   spacing=ring_mod.manifold_spacing(start.params),
-                                   options=cfg.ring, seed=cfg.seed)
+                                   spacing=(ring_mod.manifold_spacing(start.params)
+                                            if cfg.anchor_pe is None else None),
+                                   options=(cfg.ring if cfg.anchor_pe is None else
+                                            dataclasses.replace(cfg.ring, n_pe=cfg.anchor_pe)),
+                                   seed=cfg.seed)
         r.save_ring(ANCHOR, ring, role="anchor")
     return ring
 
