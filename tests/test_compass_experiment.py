@@ -50,6 +50,11 @@ def test_quick_run_writes_every_file(quick_run):
     assert not np.any(np.asarray(ring0.params.gains))
     stats = on_disk["rough_terrain_stats"]
     assert stats["passive"] == stats["ring_start"]
+    # the descents (the paper's 0 -> extreme) are walked by the same controllers
+    descents = on_disk["rough_terrain_descent_stats"]
+    assert set(descents) == set(stats)
+    assert all(d["n"] == compass.CompassConfig.quick().trials.terrains
+               for d in descents.values())
 
 
 def test_resume_reaches_the_same_result(quick_run, tmp_path):

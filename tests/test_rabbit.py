@@ -403,3 +403,21 @@ def test_validate_accepts_both_sets_and_checks_thresholds():
         Rabbit(min_hip_height=0.0).validate()
     with pytest.raises(ValueError, match="max_knee_hyperextension"):
         Rabbit(max_knee_hyperextension=-0.1).validate()
+
+
+def test_eq8_reward_forms(rng):
+    from manifold_control.learning import rewards
+
+    walker = Rabbit()
+    x = jnp.asarray(rng.standard_normal(walker.n_state))
+    u = jnp.array([60.0, -30.0, 20.0, 10.0])
+    v = float(walker.hip(x)[1][0])
+    uu = 60.0**2 + 30.0**2 + 20.0**2 + 10.0**2
+    # the default reading: u_max a torque, (|u| / u_max)^6 / 6
+    torque = rewards.RabbitReward()
+    assert float(torque(walker, x, u)) == pytest.approx(10 * v - (uu / 120.0**2) ** 3 / 6)
+    # as typeset: u.u divided by u_max itself
+    printed = rewards.RabbitReward(form="printed")
+    assert float(printed(walker, x, u)) == pytest.approx(10 * v - (uu / 120.0) ** 3 / 6)
+    with pytest.raises(ValueError, match="eq. 8 form"):
+        rewards.RabbitReward(form="cubic")

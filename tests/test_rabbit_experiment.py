@@ -1,5 +1,6 @@
 """The RABBIT experiment end to end on a tiny configuration: files, resume, gradient steps."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -26,25 +27,23 @@ def test_quick_run_writes_every_file(quick_run):
                  "rough_success.png", "rough_terrain.gif", "rough_terrain.json"):
         assert os.path.getsize(os.path.join(out, name)) > 0, name
     assert sorted(os.listdir(os.path.join(out, "rings"))) == [
-        "anchor.npz", "iter_00.npz", "iter_01.npz", "iter_02.npz"]
+        "iter_00.npz", "iter_01.npz", "iter_02.npz"]
     assert sorted(os.listdir(os.path.join(out, "measurements"))) == [
-        "anchor.json", "composite.json", "hzd.json", "iter_00.json", "iter_01.json",
-        "iter_02.json", "partners"]
-    # the quick run tries the last 2 iterations as the anchor's partner
-    assert sorted(os.listdir(os.path.join(out, "measurements", "partners"))) == [
-        "iter_01.json", "iter_02.json"]
+        "composite.json", "hzd.json", "iter_00.json", "iter_01.json", "iter_02.json"]
     comp = files.load_controller(os.path.join(out, "composite.npz"), walker="rabbit")
-    # the composite is the anchor and the iteration that crosses the most validation
-    # terrains with it (ties: the later one)
+    # the paper's composite: the iterations whose margins cover the most of the terrain
+    cfg = rabbit.RabbitConfig.quick()
+    measured = [json.load(open(os.path.join(out, "measurements", f"iter_0{k}.json")))
+                for k in range(3)]
+    chosen = rabbit.choose_composite(measured, cfg.trials.low, cfg.trials.high, 2)
     assert comp.kind == "composite" and len(comp.rings) == 2
-    crossed = summary["composite"]["candidates"]
-    best = max(sorted(crossed), key=lambda name: (crossed[name], name))
-    assert summary["composite"]["rings"] == ["anchor", best]
+    assert summary["composite"]["rings"] == chosen
     assert comp.params.centers.shape == (2 * 40, 10)
     on_disk = json.load(open(os.path.join(out, "summary.json")))
     assert on_disk["composite"]["rings"] == summary["composite"]["rings"]
-    assert set(on_disk["rough_terrain_stats"]) == {"anchor", "composite", "hzd", "iter_00",
-                                                   "iter_01", "iter_02"}
+    assert on_disk["anchor"] is None
+    assert set(on_disk["rough_terrain_stats"]) == {"composite", "hzd", "iter_00", "iter_01",
+                                                   "iter_02"}
     for phase in ("initial_ring", "shaping", "measure", "rough_terrain", "figures", "total"):
         assert on_disk["wall_s"][phase] > 0
 
@@ -60,11 +59,24 @@ def test_initial_ring_approximates_the_hzd_controller(quick_run):
     assert summary["hzd"]["multipliers"][0] < 1.0
 
 
-def test_the_anchor_is_the_hzd_controller_on_the_lowest_incline(quick_run):
-    out, summary = quick_run
-    ring0 = files.load_controller(os.path.join(out, "rings", "iter_00.npz"), walker="rabbit")
-    anchor = files.load_controller(os.path.join(out, "rings", "anchor.npz"), walker="rabbit")
-    assert summary["anchor"]["incline"] == rabbit.RabbitConfig.quick().anchor_incline
+def test_an_anchor_run_composes_the_anchor_and_its_best_partner(quick_run, tmp_path):
+    out, _ = quick_run
+    # the quick run's rings and measurements, composed the other way (--anchor)
+    anchored = str(tmp_path / "anchored")
+    os.makedirs(os.path.join(anchored, "measurements"))
+    shutil.copytree(os.path.join(out, "rings"), os.path.join(anchored, "rings"))
+    for k in range(3):
+        shutil.copy(os.path.join(out, "measurements", f"iter_0{k}.json"),
+                    os.path.join(anchored, "measurements"))
+    shutil.copy(os.path.join(out, "measurements", "hzd.json"),
+                os.path.join(anchored, "measurements"))
+    cfg = dataclasses.replace(rabbit.RabbitConfig.quick(), anchor_incline=-0.025)
+    summary = rabbit.run(anchored, cfg, progress=False)
+    ring0 = files.load_controller(os.path.join(anchored, "rings", "iter_00.npz"),
+                                  walker="rabbit")
+    anchor = files.load_controller(os.path.join(anchored, "rings", "anchor.npz"),
+                                   walker="rabbit")
+    assert summary["anchor"]["incline"] == -0.025
     # composable with the initial ring (same M and sigma); the quick run fixes its PE
     # count (the default keeps the initial ring's spacing: tests/test_ring.py)
     assert (anchor.params.scale == ring0.params.scale).all()
@@ -74,6 +86,16 @@ def test_the_anchor_is_the_hzd_controller_on_the_lowest_incline(quick_run):
     # spacing 0.3 are coarse: 26% rms along the cycle)
     assert summary["anchor"]["margins"]["lower"] is not None
     assert anchor.metadata["info"]["fit_rel_rms"] < 0.5
+    # the partner: of the last 2 iterations, the one whose composite with the anchor
+    # crosses the most validation terrains (ties: the later one)
+    assert sorted(os.listdir(os.path.join(anchored, "measurements", "partners"))) == [
+        "iter_01.json", "iter_02.json"]
+    crossed = summary["composite"]["candidates"]
+    best = max(sorted(crossed), key=lambda name: (crossed[name], name))
+    assert summary["composite"]["rings"] == ["anchor", best]
+    comp = files.load_controller(os.path.join(anchored, "composite.npz"), walker="rabbit")
+    assert comp.params.centers.shape == (2 * 40, 10)
+    assert "anchor" in summary["rough_terrain_stats"]
 
 
 def test_every_gradient_step_increases_the_value(quick_run):

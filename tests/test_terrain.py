@@ -94,3 +94,12 @@ def test_rough_terrain_is_the_papers_kind():
     winc = np.array([tile.incline for tile in walk.tiles])
     np.testing.assert_allclose(np.abs(np.diff(winc)), 0.01, atol=1e-12)
     assert winc.max() <= 1e-12 and winc.min() >= -0.15 - 1e-12
+
+
+def test_a_descent_is_the_first_half_of_its_round_trip():
+    trip = terrain.rough(7)
+    descent = terrain.rough(7, waypoints=(-0.15,))
+    inc = [tile.incline for tile in descent.tiles]
+    assert inc[0] == 0.0 and inc[-1] == pytest.approx(-0.15) and len(inc) == 16
+    # same seed: tile for tile the round trip's way down
+    assert descent.tiles == trip.tiles[:len(descent.tiles)]

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from manifold_control.errors import InputError
+from manifold_control.learning.rewards import EFFORT_FORMS
 
 
 class UsageError(InputError):
@@ -227,15 +228,23 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
             config = dataclasses.replace(config, eta_fraction=args.eta_fraction)
         if args.u_max is not None:
             config = dataclasses.replace(config, u_max=args.u_max)
-        if args.no_anchor:
-            config = dataclasses.replace(config, anchor_incline=None)
+        if args.effort_form is not None:
+            config = dataclasses.replace(config, effort_form=args.effort_form)
+        if args.anchor:
+            config = dataclasses.replace(config, anchor_incline=config.trials.low)
         summary = rabbit.run(args.out, config, progress=not args.quiet)
     data = {"out": args.out, **summary}
-    _emit(args, data, lambda d: (
-        f"{args.experiment} experiment written to {d['out']}: rings cover inclines "
-        f"{d.get('coverage')}; composite on rough terrain: {d['rough_terrain']['outcome']}; "
-        f"success over random terrains {d['rough_terrain_stats']['composite']['success_rate']:.0%}"
-        f"; {d['wall_s']['total']:.0f} s"))
+    def text(d: dict) -> str:
+        line = (f"{args.experiment} experiment written to {d['out']}: rings cover inclines "
+                f"{d.get('coverage')}; composite on rough terrain: "
+                f"{d['rough_terrain']['outcome']}; success over random terrains "
+                f"{d['rough_terrain_stats']['composite']['success_rate']:.0%}")
+        if d.get("rough_terrain_descent_stats"):
+            line += (f" (descents only: "
+                     f"{d['rough_terrain_descent_stats']['composite']['success_rate']:.0%})")
+        return line + f"; {d['wall_s']['total']:.0f} s"
+
+    _emit(args, data, text)
 
 
 def cmd_margins(args: argparse.Namespace) -> None:
@@ -344,10 +353,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eta-fraction", type=_positive, default=None,
                    help="RABBIT: gradient step as a fraction of |G| (default 0.001, the paper's)")
     p.add_argument("--u-max", type=_positive, default=None,
-                   help="RABBIT: u_max of the reward, eq. 8 (default 120, the paper's)")
-    p.add_argument("--no-anchor", action="store_true",
-                   help="RABBIT: no anchor ring; the composite is the paper's three "
-                        "iterations chosen from the margins")
+                   help="RABBIT: u_max of the reward, eq. 8, in N m (default 120, the paper's)")
+    p.add_argument("--effort-form", choices=EFFORT_FORMS, default=None,
+                   help="RABBIT: eq. 8's effort term: 'torque' (u.u/u_max^2)^3/6, the "
+                        "default, or 'printed' (u.u/u_max)^3/6 as typeset")
+    p.add_argument("--anchor", action="store_true",
+                   help="RABBIT: compose an anchor ring (HZD on the terrain's lowest "
+                        "incline) with the iteration that crosses the most validation "
+                        "terrains, instead of the paper's three iterations chosen from the "
+                        "margins")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")

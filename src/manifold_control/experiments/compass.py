@@ -12,7 +12,8 @@ Protocol (every number a configuration default, :class:`CompassConfig`):
    own incline.
 5. The composite of all rings (Sec. III-C.2) walks blind over the paper's rough terrain
    (0 -> -0.15 -> 0 rad in tiles 0.01 rad apart), and, beyond the paper, the composite,
-   every ring and the passive walker walk 50 seeded random terrains of that kind.
+   every ring and the passive walker walk 50 seeded random terrains of that kind, and
+   the 50 descents (0 -> -0.15) of the same seeds.
 
 A run writes ``DIR/config.json``, ``DIR/rings/*.npz``, ``DIR/measurements/*.json``,
 ``DIR/composite.npz``, ``DIR/trials.json``, ``DIR/summary.json``, figures, a GIF and
@@ -41,7 +42,15 @@ from manifold_control.walkers.compass_gait import CompassGait
 
 @dataclass(frozen=True)
 class TrialConfig:
-    """Rough-terrain trials (the paper's kind: a sweep 0 -> extreme -> 0, random lengths)."""
+    """Rough-terrain trials: tiles of random length whose inclines are ``step`` apart.
+
+    Two kinds of terrain, with the same seeds (a descent is the first half of the round
+    trip of its seed, tile for tile):
+
+    * round trips, a sweep 0 -> ``extreme`` -> 0 (the showcase and the main statistics);
+    * descents, 0 -> ``extreme``, the last incline continuing (the paper's words: "the
+      incline was gradually changed from 0 to 0.15"), when ``descents`` is set.
+    """
 
     terrains: int = 50
     first_seed: int = 1000
@@ -50,6 +59,7 @@ class TrialConfig:
     step: float = 0.01
     min_length: float = 0.4
     max_length: float = 1.2
+    descents: bool = True
 
 
 @dataclass(frozen=True)
@@ -181,10 +191,14 @@ def _passive_ring(run: _Run) -> ring_mod.Ring:
     return ring
 
 
-def _trial_terrains(cfg: CompassConfig) -> list[terrain_mod.TileTerrain]:
+def _trial_terrains(cfg: CompassConfig, *, descent: bool = False
+                    ) -> list[terrain_mod.TileTerrain]:
+    """The random trial terrains: round trips 0 -> extreme -> 0, or (``descent``) the
+    descents 0 -> extreme of the same seeds."""
     t = cfg.trials
     return [terrain_mod.rough(t.first_seed + i, extreme=t.extreme, step=t.step,
-                              length_range=(t.min_length, t.max_length))
+                              length_range=(t.min_length, t.max_length),
+                              waypoints=(t.extreme,) if descent else None)
             for i in range(t.terrains)]
 
 
@@ -241,38 +255,47 @@ def _trials(r: _Run, rings, comp, comp_start) -> tuple[dict, walking.WalkResult 
     if os.path.exists(path):
         return config_mod.load_json(path), None
     cfg = r.config
-    grounds = _trial_terrains(cfg)
     showcase = terrain_mod.rough(cfg.trials.showcase_seed, extreme=cfg.trials.extreme,
                                  step=cfg.trials.step,
                                  length_range=(cfg.trials.min_length, cfg.trials.max_length))
     terrain_mod.save(r.path("rough_terrain.json"), showcase)
     walk = walking.walk(r.walker, manifold.action, comp.params, comp_start, showcase,
                         dt=cfg.dt, name="composite")
-    stats = {}
-    with r.bar(len(rings) + 1, "rough-terrain trials") as bar:
-        stats["composite"] = walking.walk_many(r.walker, manifold.action, comp.params,
-                                               comp_start, grounds, dt=cfg.dt)
-        bar.update(1)
-        singles = {}
-        for name, ring in rings:
-            singles[name] = walking.walk_many(r.walker, manifold.action, ring.params,
-                                              ring.start_state, grounds, dt=cfg.dt)
-            bar.update(1)
-        passive = rings[0][1]
-        if np.any(np.asarray(passive.params.gains)):
-            stats["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
-                                                 passive.start_state, grounds, dt=cfg.dt)
-        else:
-            # the initial ring's gains are all zero: it is the zero policy exactly, so the
-            # passive walker's walks are its walks (and cost no second compilation)
-            stats["passive"] = singles[rings[0][0]]
-        stats.update(singles)
+    kinds = ("round_trip", "descent") if cfg.trials.descents else ("round_trip",)
+    with r.bar(len(kinds) * (len(rings) + 1), "rough-terrain trials") as bar:
+        stats = {kind: _stats(r, rings, comp, comp_start,
+                              _trial_terrains(cfg, descent=kind == "descent"), bar)
+                 for kind in kinds}
     data = {"showcase": {"seed": cfg.trials.showcase_seed, **walk.summary()},
-            "terrains": {"n": len(grounds), "first_seed": cfg.trials.first_seed,
+            "terrains": {"n": cfg.trials.terrains, "first_seed": cfg.trials.first_seed,
                          "extreme": cfg.trials.extreme, "step": cfg.trials.step},
-            "stats": stats}
+            "stats": stats["round_trip"]}
+    if "descent" in stats:
+        data["descent_stats"] = stats["descent"]
     terrain_mod.write_json_atomic(path, data)
     return data, walk
+
+
+def _stats(r: _Run, rings, comp, comp_start, grounds, bar) -> dict:
+    """Success over ``grounds`` of the composite, every ring and the passive walker."""
+    cfg = r.config
+    stats = {"composite": walking.walk_many(r.walker, manifold.action, comp.params,
+                                            comp_start, grounds, dt=cfg.dt)}
+    bar.update(1)
+    singles = {}
+    for name, ring in rings:
+        singles[name] = walking.walk_many(r.walker, manifold.action, ring.params,
+                                          ring.start_state, grounds, dt=cfg.dt)
+        bar.update(1)
+    passive = rings[0][1]
+    if np.any(np.asarray(passive.params.gains)):
+        stats["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
+                                             passive.start_state, grounds, dt=cfg.dt)
+    else:
+        # the initial ring's gains are all zero: it is the zero policy exactly, so the
+        # passive walker's walks are its walks (and cost no second compilation)
+        stats["passive"] = singles[rings[0][0]]
+    return stats | singles
 
 
 def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
@@ -301,12 +324,16 @@ def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
         [ring for _, ring in rings], [(0, 2, "stance leg: θ_st vs dθ_st"),
                                       (1, 3, "swing leg: θ_sw vs dθ_sw")],
         r.path("fig5_manifolds.png"), [f"{ring.incline:+.3f}" for _, ring in rings]))
-    trials = config_mod.load_json(r.path("trials.json"))["stats"]
-    names = list(trials)
-    out.append(figures.success_rates(names, [trials[n]["success_rate"] for n in names],
-                                     r.path("rough_success.png"),
-                                     title=f"success over {cfg.trials.terrains} random rough "
-                                           "terrains"))
+    trials = config_mod.load_json(r.path("trials.json"))
+    names = list(trials["stats"])
+    kinds = {f"round trip 0 → {cfg.trials.extreme} → 0": trials["stats"]}
+    if "descent_stats" in trials:
+        kinds[f"descent 0 → {cfg.trials.extreme}"] = trials["descent_stats"]
+    out.append(figures.success_rates(
+        names, {label: [stats[n]["success_rate"] for n in names]
+                for label, stats in kinds.items()},
+        r.path("rough_success.png"),
+        title=f"compass gait: success over {cfg.trials.terrains} random rough terrains"))
     return [os.path.basename(p) for p in out]
 
 
@@ -327,6 +354,7 @@ def _summary(r, rings, measured, comp, comp_measure, trials, figures_written, st
                       "multipliers": comp_measure.get("multipliers")},
         "rough_terrain": trials["showcase"],
         "rough_terrain_stats": trials["stats"],
+        "rough_terrain_descent_stats": trials.get("descent_stats"),
         "branches_stopped": stopped,
         "figures": figures_written,
         "wall_s": r.phase_s | {"total": wall},

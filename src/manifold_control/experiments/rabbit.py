@@ -13,7 +13,9 @@ Protocol (every number a configuration default, :class:`RabbitConfig`):
    margins of both controllers are reported.
 2. **20 shaping iterations.** Iteration k estimates ``dV/dG`` by the pathwise gradient
    (reverse mode through the simulator, :mod:`manifold_control.learning.pathwise`) on
-   the previous ring's incline, with eq. 8's reward (``u_max = 120``) over a 2 s horizon
+   the previous ring's incline, with eq. 8's reward (``u_max = 120`` N m, the effort term
+   ``(u.u / u_max^2)^3 / 6``; see :class:`~manifold_control.learning.rewards.RabbitReward`)
+   over a 2 s horizon
    from the ring's start state; steps ``eta = 0.1% |G|`` along it; checks that the new
    policy still walks on the incline raised by 0.003 rad (the walker must settle there)
    and relocates the manifold onto that limit cycle. The value after the step is
@@ -21,20 +23,20 @@ Protocol (every number a configuration default, :class:`RabbitConfig`):
    walker cannot settle, the run stops there and the summary says so.
 3. **Margins (Fig. 4) and Floquet multipliers** of the HZD controller, the initial ring
    and every iteration: the 10 s test on slopes, grid plus bisection.
-4. **Composite (Fig. 3).** Beyond the paper, an *anchor* ring approximates the HZD
-   controller on the terrain's lowest incline (-0.05), with the initial ring's M, sigma
-   and PE spacing: no ring shaped uphill from 0 rad walks the terrain's descent (they walk
-   backwards below -0.03), and the anchor does. The composite is the anchor plus the
+4. **Composite (Fig. 3).** The paper's: three iterations, the triple whose margins
+   together cover the most of the terrain's incline range (ties: the widest union;
+   :func:`choose_composite`). Optionally (``anchor_incline``, beyond the paper) an
+   *anchor* ring approximates the HZD controller on the terrain's lowest incline, with the
+   initial ring's M, sigma and PE spacing, and the composite is the anchor plus the
    iteration (of the last 8) whose composite with it crosses the most of 5 validation
-   terrains, seeds apart from the trials' (ties: the later). Without
-   the anchor (``anchor_incline=None``) it is the paper's: three iterations, the triple
-   whose margins together cover the most of the terrain's incline range (ties: the widest
-   union). It walks blind over the rough terrain from -0.05 to +0.15 rad (``start=0``,
-   waypoints +0.15, -0.05, 0, tiles 0.025 rad apart).
+   terrains, seeds apart from the trials' (ties: the later): with eq. 8 as printed no
+   shaped ring takes the terrain's descent, and the anchor does. The composite walks
+   blind over the rough terrain from -0.05 to +0.15 rad (``start=0``, waypoints +0.15,
+   -0.05, 0, tiles 0.025 rad apart).
 5. **Beyond the paper.** The HZD controller, the initial ring, every iteration, the
-   anchor and the composite walk 30 seeded random terrains of that kind.
+   anchor (if any) and the composite walk 30 seeded random terrains of that kind.
 
-A run writes ``DIR/config.json``, ``DIR/rings/iter_XX.npz``, ``DIR/rings/anchor.npz``,
+A run writes ``DIR/config.json``, ``DIR/rings/iter_XX.npz`` (and ``DIR/rings/anchor.npz``),
 ``DIR/measurements/*.json``, ``DIR/composite.npz``, ``DIR/trials.json``,
 ``DIR/summary.json``, figures, a GIF and ``DIR/log.txt``; every piece is written
 atomically when done, and a second run on the same DIR computes only what is missing.
@@ -107,25 +109,28 @@ class RabbitConfig:
     #: half-width of the finite-difference probe of every step, relative to |G|
     probe_step: float = 1e-8
     velocity_weight: float = 10.0  #: eq. 8
-    u_max: float = 120.0  #: eq. 8
+    u_max: float = 120.0  #: eq. 8 (N m)
+    #: eq. 8's effort term (:class:`~manifold_control.learning.rewards.RabbitReward`):
+    #: ``"torque"``, (u.u / u_max^2)^3 / 6, u_max a torque bound; ``"printed"``,
+    #: (u.u / u_max)^3 / 6 as typeset, whose effort dominates: with it shaping slows the
+    #: walker until it stalls at +0.021 (iteration 7; README)
+    effort_form: str = "torque"
     margin_span: tuple[float, float] = (-0.3, 0.3)
     margin_step: float = 0.05  #: grid of the margins (then bisection to 0.05/64)
     margin_refine_rounds: int = 2  #: bisection rounds at each end of the margins
     margin_refine_points: int = 7  #: inclines walked together in each round
-    composite_rings: int = 3  #: without an anchor: rings composed, chosen from the margins
-    #: the anchor: a second ring fitted to the HZD controller on this incline (the rough
-    #: terrain's lowest), with the initial ring's M, sigma and PE spacing; with it the
+    composite_rings: int = 3  #: the paper's composite: rings chosen from the margins
+    #: an optional *anchor* (beyond the paper; ``None``: off, the paper's composite): a
+    #: second ring fitted to the HZD controller on this incline (the rough terrain's
+    #: lowest, -0.05), with the initial ring's M, sigma and PE spacing; with it the
     #: composite is the anchor plus one iteration, the one whose composite with the
     #: anchor crosses the most validation terrains (``trials.validation``, seeds apart
-    #: from the trials'; ties: the later iteration; :func:`_anchor_partner`). ``None``:
-    #: the paper's composite of ``composite_rings`` iterations chosen from the margins
-    #: (:func:`choose_composite`). Why: the initial ring (at 0 rad) walks only down to
-    #: -0.028 (walks backwards below), shaping uphill raises that, and no iteration can
-    #: take the terrain's descent; the anchor walks -0.171 ... +0.126. On the u_max = 600
-    #: run, over the 30 trial terrains: anchor alone 33%, anchor + iteration 17 100%,
-    #: anchor + 18 43%, anchor + 0 + 17 63%; the composite's own margins and 10 s walks on
-    #: the tile inclines do not tell these apart (17 and 18 both walk 6 of the 9)
-    anchor_incline: float | None = -0.05
+    #: from the trials'; ties: the later iteration; :func:`_anchor_partner`). It is what
+    #: makes a composite cross with ``effort_form="printed"``: those rings walk backwards
+    #: below -0.03 and none can take the terrain's descent (the anchor walks -0.171 ...
+    #: +0.126). On that reading's u_max = 600 run, over the 30 trial terrains: anchor
+    #: alone 33%, anchor + iteration 17 100%, anchor + 18 43%, anchor + 0 + 17 63%
+    anchor_incline: float | None = None
     #: PEs of the anchor; ``None``: as many as keep the initial ring's mean spacing
     anchor_pe: int | None = None
     #: the anchor's partner is sought among the last this many iterations (``None``: all);
@@ -146,8 +151,8 @@ class RabbitConfig:
             iterations=2, horizon=0.7, gradient_method="forward",
             margin_span=(-0.05, 0.05), margin_step=0.05,
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
-            # the anchor as many PEs as the rings: it reuses their compiled programs
-            anchor_incline=-0.025, anchor_pe=40, partner_candidates=2,
+            # with an anchor (tests): as many PEs as the rings, to reuse their programs
+            anchor_pe=40, partner_candidates=2,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
                                      max_length=0.5, validation=1))
 
@@ -163,7 +168,8 @@ class _Run(rundir.RunDir):
     def __init__(self, out: str, config: RabbitConfig, progress: bool):
         super().__init__(out, config, "rabbit", progress)
         self.walker, self.hzd_policy, self.hzd_params, self.hzd_x0 = hzd.default_controller()
-        self.reward = rewards.RabbitReward(config.velocity_weight, config.u_max)
+        self.reward = rewards.RabbitReward(config.velocity_weight, config.u_max,
+                                           config.effort_form)
 
     def improve(self, prev: ring_mod.Ring, incline: float, k: int):
         """One pathwise-gradient step on the previous ring's own incline (Sec. IV-B)."""
@@ -457,7 +463,8 @@ def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
         r.path("fig5_manifolds.png"), [f"iteration {k}" for k in picks]))
     stats = config_mod.load_json(r.path("trials.json"))["stats"]
     names = list(stats)
-    out.append(figures.success_rates(names, [stats[n]["success_rate"] for n in names],
+    out.append(figures.success_rates(names,
+                                     {"random": [stats[n]["success_rate"] for n in names]},
                                      r.path("rough_success.png"),
                                      title=f"RABBIT: success over {cfg.trials.terrains} "
                                            "random rough terrains"))

@@ -520,7 +520,7 @@ def rabbit_problem(*, n_pe: int = 400, gain_std: float = 0.0, seed: int = 0,
                    seconds: float = 2.0, dt: float = DEFAULT_DT,
                    ring_options: dict | None = None) -> Problem:
     """A RABBIT manifold controller: a ring fitted to an HZD gait (:func:`rabbit_gait`) on
-    flat ground, with eq. 8's reward.
+    flat ground, with eq. 8's reward as printed (``RabbitReward(form="printed")``).
 
     ``ring_options`` overrides :data:`RABBIT_RING` (fields of
     :class:`~manifold_control.control.ring.RingOptions`); ``gain_std`` > 0 adds
@@ -538,7 +538,9 @@ def rabbit_problem(*, n_pe: int = 400, gain_std: float = 0.0, seed: int = 0,
         rng = np.random.default_rng(seed)
         gains = gains + gain_std * rng.standard_normal(gains.shape)
     params = ring.params._replace(gains=jnp.asarray(gains))
-    return Problem(walker, RabbitReward(), params, np.asarray(ring.start_state),
+    # eq. 8 as printed: its effort term is ~20x the velocity term, so the check exercises
+    # the torque part of the gradient as much as the motion part (the README's numbers)
+    return Problem(walker, RabbitReward(form="printed"), params, np.asarray(ring.start_state),
                    terrain_mod.slope(0.0), seconds, dt,
                    f"RABBIT ring of {n_pe} PEs fitted to {gait}, flat ground "
                    f"(fit rel. rms {ring.report['fit_rel_rms']:.2g})",

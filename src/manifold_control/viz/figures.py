@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import jax
 import matplotlib.pyplot as plt
@@ -114,12 +114,21 @@ def manifold_projections(rings: Sequence, pairs: Sequence[tuple[int, int, str]],
     return _save(fig, path)
 
 
-def success_rates(names: Sequence[str], rates: Sequence[float], path: str, *,
+def success_rates(names: Sequence[str], rates: Mapping[str, Sequence[float]], path: str, *,
                   title: str) -> str:
-    """Bar chart of success rates over random terrains."""
-    fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(names)), 4))
-    ax.bar(range(len(names)), 100 * np.asarray(rates), color="tab:blue")
+    """Bar chart of success rates over random terrains.
+
+    ``rates`` maps a label (a kind of terrain) to one rate per name in ``names``; several
+    labels give grouped bars with a legend.
+    """
+    fig, ax = plt.subplots(figsize=(max(6, 0.35 * len(names) * max(1, len(rates))), 4))
+    width = 0.8 / len(rates)
+    for k, (label, values) in enumerate(rates.items()):
+        ax.bar(np.arange(len(names)) + (k - (len(rates) - 1) / 2) * width,
+               100 * np.asarray(values), width, label=label)
     ax.set_xticks(range(len(names)), names, rotation=90, fontsize=7)
     ax.set(ylabel="success (%)", ylim=(0, 105), title=title)
     ax.grid(alpha=0.3, axis="y")
+    if len(rates) > 1:
+        ax.legend(fontsize=8, loc="upper right")
     return _save(fig, path)
