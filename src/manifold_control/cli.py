@@ -218,7 +218,7 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
         if args.batch:
             config = dataclasses.replace(
                 config, search=dataclasses.replace(config.search, batch=args.batch))
-        summary = compass.run(args.out, config, progress=not args.quiet)
+        summary = compass.run(args.out, config, progress=not args.quiet, workers=args.workers)
     else:
         from manifold_control.experiments import rabbit
 
@@ -232,7 +232,7 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
             config = dataclasses.replace(config, effort_form=args.effort_form)
         if args.anchor:
             config = dataclasses.replace(config, anchor_incline=config.trials.low)
-        summary = rabbit.run(args.out, config, progress=not args.quiet)
+        summary = rabbit.run(args.out, config, progress=not args.quiet, workers=args.workers)
     data = {"out": args.out, **summary}
     def text(d: dict) -> str:
         line = (f"{args.experiment} experiment written to {d['out']}: rings cover inclines "
@@ -362,6 +362,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "incline) with the iteration that crosses the most validation "
                         "terrains, instead of the paper's three iterations chosen from the "
                         "margins")
+    p.add_argument("--workers", type=_positive_int, default=None,
+                   help="threads for independent walks (default: one per CPU core; the "
+                        "result does not depend on it)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")

@@ -126,8 +126,8 @@ def _ring_name(branch: str, k: int) -> str:
 class _Run(rundir.RunDir):
     """The compass run directory (:class:`rundir.RunDir`) with its walker and search."""
 
-    def __init__(self, out: str, config: CompassConfig, progress: bool):
-        super().__init__(out, config, "compass", progress)
+    def __init__(self, out: str, config: CompassConfig, progress: bool, workers: int | None):
+        super().__init__(out, config, "compass", progress, workers)
         self.walker = CompassGait()
         self.reward = rewards.ProgressReward(config.effort_weight)
 
@@ -206,24 +206,28 @@ def _nearest_start(rings: list[tuple[str, ring_mod.Ring]], incline: float) -> np
     return min(rings, key=lambda nr: abs(nr[1].incline - incline))[1].start_state
 
 
-def run(out: str, config: CompassConfig = CompassConfig(), *, progress: bool = True) -> dict:
-    """Run (or resume) the whole experiment into directory ``out``; returns the summary."""
+def run(out: str, config: CompassConfig = CompassConfig(), *, progress: bool = True,
+        workers: int | None = None) -> dict:
+    """Run (or resume) the whole experiment into directory ``out``; returns the summary.
+
+    ``workers``: threads for independent pieces (the two shaping branches, the rings'
+    margins, the trials; ``None``: one per core); the result does not depend on it.
+    """
     t_start = time.perf_counter()
-    r = _Run(out, config, progress)
+    r = _Run(out, config, progress, workers)
     r.log("run started")
     with r.timed("initial_ring"):
         start = _passive_ring(r)
     with r.timed("shaping"):
-        down, down_stop = _shape_branch(r, start, "down", 1, config.down_step,
-                                        config.down_iterations)
-        up, up_stop = _shape_branch(r, start, "up", 2, config.up_step, config.up_iterations)
+        # the branches are independent (each from the initial ring, its own seeds)
+        (down, down_stop), (up, up_stop) = r.map(
+            lambda branch: _shape_branch(r, start, *branch),
+            [("down", 1, config.down_step, config.down_iterations),
+             ("up", 2, config.up_step, config.up_iterations)])
     rings = [("ring_start", start)] + down + up
     with r.timed("measure"):
         with r.bar(len(rings), "margins and Floquet") as bar:
-            measured = []
-            for name, ring in rings:
-                measured.append(_measure(r, name, ring))
-                bar.update(1)
+            measured = r.map(lambda named: _measure(r, *named), rings, bar)
     with r.timed("composite"):
         stored = [files.load_controller(r.path("rings", f"{name}.npz")) for name, _ in rings]
         comp = files.compose(stored)
@@ -262,10 +266,8 @@ def _trials(r: _Run, rings, comp, comp_start) -> tuple[dict, walking.WalkResult 
     walk = walking.walk(r.walker, manifold.action, comp.params, comp_start, showcase,
                         dt=cfg.dt, name="composite")
     kinds = ("round_trip", "descent") if cfg.trials.descents else ("round_trip",)
-    with r.bar(len(kinds) * (len(rings) + 1), "rough-terrain trials") as bar:
-        stats = {kind: _stats(r, rings, comp, comp_start,
-                              _trial_terrains(cfg, descent=kind == "descent"), bar)
-                 for kind in kinds}
+    grounds = {kind: _trial_terrains(cfg, descent=kind == "descent") for kind in kinds}
+    stats = _stats(r, rings, comp, comp_start, grounds)
     data = {"showcase": {"seed": cfg.trials.showcase_seed, **walk.summary()},
             "terrains": {"n": cfg.trials.terrains, "first_seed": cfg.trials.first_seed,
                          "extreme": cfg.trials.extreme, "step": cfg.trials.step},
@@ -276,26 +278,31 @@ def _trials(r: _Run, rings, comp, comp_start) -> tuple[dict, walking.WalkResult 
     return data, walk
 
 
-def _stats(r: _Run, rings, comp, comp_start, grounds, bar) -> dict:
-    """Success over ``grounds`` of the composite, every ring and the passive walker."""
+def _stats(r: _Run, rings, comp, comp_start, grounds: dict) -> dict:
+    """Success of the composite, every ring and the passive walker over each kind of
+    terrain in ``grounds`` (``{kind: terrains}``); the walks run in ``r.workers`` threads,
+    the two composites' (the costly ones) first."""
     cfg = r.config
-    stats = {"composite": walking.walk_many(r.walker, manifold.action, comp.params,
-                                            comp_start, grounds, dt=cfg.dt)}
-    bar.update(1)
-    singles = {}
-    for name, ring in rings:
-        singles[name] = walking.walk_many(r.walker, manifold.action, ring.params,
-                                          ring.start_state, grounds, dt=cfg.dt)
-        bar.update(1)
+    controllers = [("composite", comp.params, comp_start)] + [
+        (name, ring.params, ring.start_state) for name, ring in rings]
+    jobs = [(kind, *c) for c in controllers for kind in grounds]
+    with r.bar(len(jobs), "rough-terrain trials") as bar:
+        done = r.map(lambda job: walking.walk_many(r.walker, manifold.action, job[2], job[3],
+                                                   grounds[job[0]], dt=cfg.dt), jobs, bar)
+    results = {(kind, name): res for (kind, name, _, _), res in zip(jobs, done, strict=True)}
     passive = rings[0][1]
-    if np.any(np.asarray(passive.params.gains)):
-        stats["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
-                                             passive.start_state, grounds, dt=cfg.dt)
-    else:
-        # the initial ring's gains are all zero: it is the zero policy exactly, so the
-        # passive walker's walks are its walks (and cost no second compilation)
-        stats["passive"] = singles[rings[0][0]]
-    return stats | singles
+    stats = {}
+    for kind, terrains in grounds.items():
+        stats[kind] = {"composite": results[kind, "composite"]}
+        if np.any(np.asarray(passive.params.gains)):
+            stats[kind]["passive"] = walking.walk_many(r.walker, simulate.ZeroPolicy(1), None,
+                                                       passive.start_state, terrains, dt=cfg.dt)
+        else:
+            # the initial ring's gains are all zero: it is the zero policy exactly, so the
+            # passive walker's walks are its walks (and cost no second compilation)
+            stats[kind]["passive"] = results[kind, rings[0][0]]
+        stats[kind] |= {name: results[kind, name] for name, _ in rings}
+    return stats
 
 
 def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:

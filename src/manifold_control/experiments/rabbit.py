@@ -165,8 +165,8 @@ def _name(k: int) -> str:
 
 
 class _Run(rundir.RunDir):
-    def __init__(self, out: str, config: RabbitConfig, progress: bool):
-        super().__init__(out, config, "rabbit", progress)
+    def __init__(self, out: str, config: RabbitConfig, progress: bool, workers: int | None):
+        super().__init__(out, config, "rabbit", progress, workers)
         self.walker, self.hzd_policy, self.hzd_params, self.hzd_x0 = hzd.default_controller()
         self.reward = rewards.RabbitReward(config.velocity_weight, config.u_max,
                                            config.effort_form)
@@ -263,12 +263,11 @@ def _anchor_partner(r: _Run, rings: list[tuple[str, ring_mod.Ring]],
 
     if cfg.partner_candidates is not None:
         rings = rings[-cfg.partner_candidates:]
-    tested = {}
     with r.bar(len(rings), "composite candidates") as bar:
-        for name, ring in rings:
-            tested[name] = r.cached_json(os.path.join("measurements", "partners", f"{name}.json"),
-                                         lambda name=name, ring=ring: test(name, ring))
-            bar.update(1)
+        done = r.map(lambda nr: r.cached_json(
+            os.path.join("measurements", "partners", f"{nr[0]}.json"),
+            lambda: test(*nr)), rings, bar)
+    tested = {name: res for (name, _), res in zip(rings, done, strict=True)}
     best = max(rings, key=lambda nr: (tested[nr[0]]["crossed"], nr[1].iteration))
     return best[0], tested
 
@@ -327,10 +326,15 @@ def choose_composite(measured: list[dict], low: float, high: float, size: int) -
     return sorted((m["name"] for m in best), key=lambda n: n)
 
 
-def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = True) -> dict:
-    """Run (or resume) the whole RABBIT experiment into ``out``; returns the summary."""
+def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = True,
+        workers: int | None = None) -> dict:
+    """Run (or resume) the whole RABBIT experiment into ``out``; returns the summary.
+
+    ``workers``: threads for independent pieces (margins, candidates, trials; ``None``:
+    one per core); the result does not depend on it.
+    """
     t_start = time.perf_counter()
-    r = _Run(out, config, progress)
+    r = _Run(out, config, progress, workers)
     r.log("run started")
     with r.timed("initial_ring"):
         start = _initial_ring(r)
@@ -349,19 +353,19 @@ def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = Tru
         r.log(f"shaping stopped: {branch.stopped}")
     rings = [(_name(k), ring) for k, ring in enumerate(branch.rings)]
     with r.timed("measure"):
-        with r.bar(len(rings) + 1, "margins, Floquet, J") as bar:
-            measured = [_measure_hzd(r)]
-            bar.update(1)
-            for name, ring in rings:
-                measured.append(_measure(r, name, manifold.action, ring.params,
-                                         ring.start_state, ring.incline,
-                                         {"iteration": ring.iteration, "controller": "ring"}))
-                bar.update(1)
-            anchor_m = None
+        with r.bar(len(rings) + 1 + (anchor is not None), "margins, Floquet, J") as bar:
+            jobs = [lambda: _measure_hzd(r)] + [
+                lambda name=name, ring=ring: _measure(
+                    r, name, manifold.action, ring.params, ring.start_state, ring.incline,
+                    {"iteration": ring.iteration, "controller": "ring"})
+                for name, ring in rings]
             if anchor is not None:
-                anchor_m = _measure(r, ANCHOR, manifold.action, anchor.params,
-                                    anchor.start_state, anchor.incline,
-                                    {"iteration": None, "controller": "anchor"})
+                jobs.append(lambda: _measure(r, ANCHOR, manifold.action, anchor.params,
+                                             anchor.start_state, anchor.incline,
+                                             {"iteration": None, "controller": "anchor"}))
+            done = r.map(lambda job: job(), jobs, bar)
+            measured = done[:len(rings) + 1]
+            anchor_m = done[-1] if anchor is not None else None
     with r.timed("composite"):
         by_name, candidates = dict(rings), None
         if anchor is None:
@@ -421,11 +425,10 @@ def _trials(r: _Run, rings, comp, comp_start) -> tuple[dict, walking.WalkResult 
                    ("hzd", r.hzd_policy, r.hzd_params, r.hzd_x0)]
     controllers += [(name, manifold.action, ring.params, ring.start_state)
                     for name, ring in rings]
-    stats = {}
     with r.bar(len(controllers), "rough-terrain trials") as bar:
-        for name, policy, params, x0 in controllers:
-            stats[name] = walking.walk_many(r.walker, policy, params, x0, grounds, dt=cfg.dt)
-            bar.update(1)
+        done = r.map(lambda c: walking.walk_many(r.walker, c[1], c[2], c[3], grounds,
+                                                 dt=cfg.dt), controllers, bar)
+    stats = {name: res for (name, *_), res in zip(controllers, done, strict=True)}
     data = {"showcase": {"seed": t.showcase_seed, **walk.summary()},
             "terrains": {"n": len(grounds), "first_seed": t.first_seed, "low": t.low,
                          "high": t.high, "step": t.step},

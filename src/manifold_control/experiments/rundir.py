@@ -11,7 +11,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -35,10 +36,14 @@ class RunDir:
             ``config.json``; a directory holding another configuration is refused.
         walker_name: the walker of every controller file of the run.
         progress: show tqdm progress bars.
+        workers: threads of :meth:`map` (``None``: one per CPU core). The results do not
+            depend on it.
     """
 
-    def __init__(self, out: str, config: Any, walker_name: str, progress: bool = True):
+    def __init__(self, out: str, config: Any, walker_name: str, progress: bool = True,
+                 workers: int | None = None):
         self.out, self.config, self.walker_name, self.progress = out, config, walker_name, progress
+        self.workers = max(1, workers if workers is not None else len(os.sched_getaffinity(0)))
         self.phase_s: dict[str, float] = {}
         os.makedirs(os.path.join(out, "rings"), exist_ok=True)
         os.makedirs(os.path.join(out, "measurements"), exist_ok=True)
@@ -54,6 +59,34 @@ class RunDir:
 
     def bar(self, total: int, desc: str):
         return tqdm(total=total, desc=desc, disable=not self.progress, leave=False)
+
+    def map(self, fn: Callable[[Any], Any], items: Sequence[Any], bar=None) -> list:
+        """``[fn(item) for item in items]``, in up to ``workers`` threads.
+
+        A compiled JAX program releases the GIL while it runs, and XLA runs one walk batch
+        on one core, so independent pieces (the margins of different rings, their trials,
+        the two shaping branches) in threads use every core. Results keep the order of
+        ``items``; ``bar`` (if given) advances as each finishes; the first exception is
+        raised once the running pieces are done (what they finished is on disk).
+        """
+        if self.workers == 1 or len(items) <= 1:
+            out = []
+            for item in items:
+                out.append(fn(item))
+                if bar is not None:
+                    bar.update(1)
+            return out
+        with ThreadPoolExecutor(min(self.workers, len(items))) as pool:
+            futures = [pool.submit(fn, item) for item in items]
+            if bar is not None:
+                for f in futures:
+                    f.add_done_callback(lambda _: bar.update(1))
+            try:
+                return [f.result() for f in futures]
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
 
     def timed(self, phase: str):
         """Context manager adding the wall time of its block to ``phase_s[phase]``."""
