@@ -457,8 +457,10 @@ def _figures(r: _Run, rings, measured, comp, comp_start, walk) -> list[str]:
                 "upper": m["margins"]["upper"]} for m in measured]
     out.append(figures.margins_plot(entries, r.path("fig4_margins.png"),
                                     title="RABBIT: 10 s stability margins per iteration",
-                                    xlabel="iteration (HZD = the original controller; "
-                                           "anchor = HZD's ring on the lowest incline)"))
+                                    xlabel="iteration (HZD = the original controller"
+                                           + ("; anchor = HZD's ring on the lowest incline)"
+                                              if any(m["controller"] == "anchor"
+                                                     for m in measured) else ")")))
     picks = sorted({0, len(rings) // 3, 2 * len(rings) // 3, len(rings) - 1})
     out.append(figures.manifold_projections(
         [rings[k][1] for k in picks],
