@@ -157,3 +157,11 @@ def test_reproduce_rabbit_refuses_a_directory_of_another_run(quick_run):
     assert proc.returncode == 2
     assert "different configuration" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_an_unknown_effort_form_is_refused_before_anything_is_written(tmp_path):
+    out = str(tmp_path / "bad")
+    with pytest.raises(ValueError, match="eq. 8 form"):
+        rabbit.run(out, dataclasses.replace(rabbit.RabbitConfig.quick(), effort_form="cubic"),
+                   progress=False)
+    assert not os.path.exists(out)

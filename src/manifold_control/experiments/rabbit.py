@@ -166,10 +166,11 @@ def _name(k: int) -> str:
 
 class _Run(rundir.RunDir):
     def __init__(self, out: str, config: RabbitConfig, progress: bool, workers: int | None):
-        super().__init__(out, config, "rabbit", progress, workers)
-        self.walker, self.hzd_policy, self.hzd_params, self.hzd_x0 = hzd.default_controller()
+        # the reward first: a bad effort_form is refused before anything is written
         self.reward = rewards.RabbitReward(config.velocity_weight, config.u_max,
                                            config.effort_form)
+        super().__init__(out, config, "rabbit", progress, workers)
+        self.walker, self.hzd_policy, self.hzd_params, self.hzd_x0 = hzd.default_controller()
 
     def improve(self, prev: ring_mod.Ring, incline: float, k: int):
         """One pathwise-gradient step on the previous ring's own incline (Sec. IV-B)."""
