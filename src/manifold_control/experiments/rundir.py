@@ -69,14 +69,7 @@ class RunDir:
         ``items``; ``bar`` (if given) advances as each finishes; the first exception is
         raised once the running pieces are done (what they finished is on disk).
         """
-        if self.workers == 1 or len(items) <= 1:
-            out = []
-            for item in items:
-                out.append(fn(item))
-                if bar is not None:
-                    bar.update(1)
-            return out
-        with ThreadPoolExecutor(min(self.workers, len(items))) as pool:
+        with ThreadPoolExecutor(max(1, min(self.workers, len(items)))) as pool:
             futures = [pool.submit(fn, item) for item in items]
             if bar is not None:
                 for f in futures:
@@ -84,8 +77,7 @@ class RunDir:
             try:
                 return [f.result() for f in futures]
             except BaseException:
-                for f in futures:
-                    f.cancel()
+                pool.shutdown(cancel_futures=True)
                 raise
 
     def timed(self, phase: str):
