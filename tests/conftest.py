@@ -1,9 +1,26 @@
-"""Test configuration: float64 (imported through the package) and shared fixtures."""
+"""Test configuration: float64 (imported through the package), a compilation cache for
+the whole run, and shared fixtures."""
 
-import jax
-import pytest
+import atexit
+import os
+import shutil
+import tempfile
 
-import manifold_control  # noqa: F401  (switches JAX to float64)
+# One persistent compilation cache per test run, fresh and private to it, shared by this
+# process and the command-line subprocesses it starts (they inherit the variable): a
+# program compiled by one module or subprocess is read back by the others, also after
+# the per-module cache clearing below. Set before the package is imported; an existing
+# setting is kept (``tests/test_compile_cache.py`` checks the cache is safe to read back
+# under threads and concurrent processes).
+if not os.environ.get("MANIFOLD_CONTROL_JAX_CACHE"):
+    _CACHE = tempfile.mkdtemp(prefix="manifold-control-test-jax-cache-")
+    os.environ["MANIFOLD_CONTROL_JAX_CACHE"] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+import manifold_control  # noqa: E402, F401  (switches JAX to float64)
 
 assert jax.config.jax_enable_x64
 

@@ -33,6 +33,7 @@ options static, differentiable in forward and reverse mode, and batched with
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -135,6 +136,26 @@ class Rollout(NamedTuple):
     dense: Dense | None
 
 
+class Limits(NamedTuple):
+    """A rollout's bounds as arrays, so that one compiled program serves every bound.
+
+    t_stop: the trajectory finishes once its clock reaches this time (s); n_chunks: the
+    loop's length in chunks of ``_CHUNK`` steps (:func:`n_chunks_for`); stop_after:
+    ``success`` after this many impacts (0 = never).
+    """
+
+    t_stop: Array
+    n_chunks: Array
+    stop_after: Array
+
+
+def limits_for(n_steps: int, options: SimOptions) -> Limits:
+    """The :class:`Limits` of a rollout of ``n_steps`` steps under ``options``."""
+    return Limits(jnp.asarray(n_steps * options.dt - 0.5 * options.dt, jnp.float64),
+                  jnp.asarray(n_chunks_for(n_steps, options), jnp.int32),
+                  jnp.asarray(options.stop_after, jnp.int32))
+
+
 class _Carry(NamedTuple):
     z: Array  #: augmented state [x, V, E]
     foot: Array
@@ -208,7 +229,7 @@ def _hermite(z0, z1, f0, f1, h, s):
 
 
 def _make_step(walker, policy, params, ground, goal_x, reward, options: SimOptions,
-               t_end: float):
+               limits: Limits):
     """Build ``advance`` (one plain RK4 step, or idle while an impact is pending) and
     ``resolve`` (locate the pending impact inside its step, reset, finish the step)."""
     n = walker.n_state
@@ -244,9 +265,8 @@ def _make_step(walker, policy, params, ground, goal_x, reward, options: SimOptio
         code = jnp.where(t_new - t_last > options.max_step_time, base.NO_IMPACT, code)
         diverged = ~jnp.all(jnp.isfinite(z_new))
         code = jnp.where(diverged, base.DIVERGED, code)
-        finished = (code != base.RUNNING) | (foot_new[0] >= goal_x) | (t_new >= t_end - 0.5 * dt)
-        if options.stop_after > 0:
-            finished = finished | (n_imp >= options.stop_after)
+        finished = ((code != base.RUNNING) | (foot_new[0] >= goal_x) | (t_new >= limits.t_stop)
+                    | ((limits.stop_after > 0) & (n_imp >= limits.stop_after)))
         frozen = c.done | diverged
         return c._replace(
             z=jnp.where(frozen, c.z, z_new),
@@ -324,8 +344,12 @@ def n_chunks_for(n_steps: int, options: SimOptions) -> int:
     return -(-n_steps // _CHUNK) + -(-max_impacts * (_CHUNK - 1) // _CHUNK) + 1
 
 
-def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, options, reward):
-    """The rollout itself (see :func:`rollout`); array arguments first, for ``vmap``."""
+def _rollout(params, x0, ground, foot0, goal_x, limits=None, *, walker, policy, n_steps,
+             options, reward):
+    """The rollout itself (see :func:`rollout`); array arguments first, for ``vmap``.
+
+    ``limits`` (:class:`Limits`) bound an ``early_exit`` rollout (``n_steps`` is then
+    unused); otherwise they follow from ``n_steps`` and ``options``."""
     # The loop runs in chunks of _CHUNK steps. A step whose guard crosses zero is not
     # taken at once: the trajectory idles until the end of its chunk, where the impact is
     # located inside that step and resolved. Under vmap a lax.cond runs both branches, so
@@ -333,8 +357,11 @@ def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, opti
     # resolving once per chunk costs it once per _CHUNK steps. Each trajectory keeps its
     # own clock, so the idling changes no result. Only the outer loop stacks outputs.
     n = walker.n_state
+    early_exit = options.early_exit and not options.record
+    if limits is None:
+        limits = limits_for(n_steps, options)
     advance, resolve, _ = _make_step(walker, policy, params, ground, goal_x, reward, options,
-                                     n_steps * options.dt)
+                                     limits)
     width = 2 * n + 5
 
     # Reverse mode: each step is rematerialized (jax.checkpoint), so the backward pass
@@ -354,8 +381,7 @@ def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, opti
         c, row = lax.cond(c.pending, resolve_remat, lambda c: (c, empty), c)
         return c, (row, ~jnp.isnan(row[0]), dense)
 
-    n_chunks = n_chunks_for(n_steps, options)
-    if options.early_exit and not options.record:
+    if early_exit:
         # stop as soon as the trajectory (every trajectory, under vmap) is done
         cap = options.max_impacts
 
@@ -366,12 +392,12 @@ def _rollout(params, x0, ground, foot0, goal_x, *, walker, policy, n_steps, opti
             return c, ev.at[slot].set(row), j + 1
 
         ev0 = jnp.full((cap + 1, width), jnp.nan, x0.dtype)
-        carry, ev, _ = lax.while_loop(lambda s: (~s[0].done) & (s[2] < n_chunks), body,
+        carry, ev, _ = lax.while_loop(lambda s: (~s[0].done) & (s[2] < limits.n_chunks), body,
                                       (_initial_carry(x0, foot0), ev0, 0))
         log = _log_from_rows(ev[:cap], n)
     else:
         carry, (rows, valid, dense) = lax.scan(outer, _initial_carry(x0, foot0), None,
-                                               length=n_chunks)
+                                               length=n_chunks_for(n_steps, options))
         log = _compact_log(rows, valid, n, options.max_impacts)
     outcome = jnp.where(carry.done, carry.outcome, base.TOO_SLOW)
     dense_out = None
@@ -391,10 +417,10 @@ _STATIC = ("walker", "policy", "n_steps", "options", "reward")
 _rollout_jit = jax.jit(_rollout, static_argnames=_STATIC)
 
 
-def _batch(params, x0, ground, foot0, goal, *, walker, policy, n_steps, options, reward,
-           batch_params, batch_ground):
+def _batch(params, x0, ground, foot0, goal, limits=None, *, walker, policy, n_steps, options,
+           reward, batch_params, batch_ground):
     fn = jax.vmap(
-        lambda p, x, gr, f, g: _rollout(p, x, gr, f, g, walker=walker, policy=policy,
+        lambda p, x, gr, f, g: _rollout(p, x, gr, f, g, limits, walker=walker, policy=policy,
                                         n_steps=n_steps, options=options, reward=reward),
         in_axes=(0 if batch_params else None, 0, 0 if batch_ground else None, 0, 0),
     )
@@ -404,21 +430,51 @@ def _batch(params, x0, ground, foot0, goal, *, walker, policy, n_steps, options,
 _batch_jit = jax.jit(_batch, static_argnames=_STATIC + ("batch_params", "batch_ground"))
 
 
+def _bucket(size: int, smallest: int) -> int:
+    """``size`` rounded up to a power of two, at least ``smallest``: array sizes that let
+    rollouts of similar sizes share one compiled program."""
+    return max(smallest, 1 << (size - 1).bit_length())
+
+
 def _prepare(walker, policy, params, x0, ground, seconds, foot0, goal_x, options, reward,
              batch):
-    """Arrays (dynamic) and keyword options (static) of a single or batched rollout."""
+    """Arrays (dynamic) and keyword options (static) of a single or batched rollout.
+
+    Rollouts that differ only in their bounds share one compiled program: an
+    ``early_exit`` rollout's bounds (its time, impact count and loop length) are arrays
+    and its impact log has a power-of-two capacity (at least the default 64 rows; the rows
+    past ``max_impacts`` are cut off after the run); every terrain is padded to a power of
+    two of breakpoints (at least 16), which changes no number (:func:`terrain.pad`)."""
     n_steps = int(math.ceil(seconds / options.dt - 1e-9))
     x0 = jnp.asarray(x0, dtype=jnp.float64)
+    ground = terrain_mod.pad(ground, _bucket(int(ground.xs.shape[-1]), 16))
+    limits = None
+    if options.early_exit and not options.record:
+        limits = limits_for(n_steps, options)
+        options = dataclasses.replace(options, stop_after=0, min_stride=SimOptions.min_stride,
+                                      max_impacts=_bucket(options.max_impacts, 64))
+        n_steps = 0
     static = dict(walker=walker, policy=policy, n_steps=n_steps, options=options, reward=reward)
     if batch is None:
         foot0 = jnp.zeros(2) if foot0 is None else jnp.asarray(foot0, dtype=jnp.float64)
-        return _rollout_jit, (params, x0, ground, foot0, jnp.asarray(goal_x, jnp.float64)), static
+        return _rollout_jit, (params, x0, ground, foot0, jnp.asarray(goal_x, jnp.float64),
+                              limits), static
     b = x0.shape[0]
     foot0 = jnp.broadcast_to(jnp.zeros(2) if foot0 is None else jnp.asarray(foot0, jnp.float64),
                              (b, 2))
     goal = jnp.broadcast_to(jnp.asarray(goal_x, jnp.float64), (b,))
     static.update(batch_params=batch[0], batch_ground=batch[1])
-    return _batch_jit, (params, x0, ground, foot0, goal), static
+    return _batch_jit, (params, x0, ground, foot0, goal, limits), static
+
+
+def _cut_log(result: Rollout, max_impacts: int, batched: bool) -> Rollout:
+    """The rollout with its impact log cut to ``max_impacts`` rows."""
+    axis = 1 if batched else 0
+    if result.impacts.time.shape[axis] == max_impacts:
+        return result
+    cut = jax.tree_util.tree_map(lambda a: lax.slice_in_dim(a, 0, max_impacts, axis=axis),
+                                 result.impacts)
+    return result._replace(impacts=cut)
 
 
 def rollout(
@@ -453,7 +509,7 @@ def rollout(
     """
     fn, args, static = _prepare(walker, policy, params, x0, ground, seconds, foot0, goal_x,
                                 options, reward, None)
-    return fn(*args, **static)
+    return _cut_log(fn(*args, **static), options.max_impacts, batched=False)
 
 
 def rollout_batch(
@@ -483,8 +539,8 @@ def rollout_batch(
                                 options, reward, (batch_params, batch_ground))
     if compile_only:
         compiled = fn.lower(*args, **static).compile()
-        return lambda: compiled(*args)
-    return fn(*args, **static)
+        return lambda: _cut_log(compiled(*args), options.max_impacts, batched=True)
+    return _cut_log(fn(*args, **static), options.max_impacts, batched=True)
 
 
 def compiled_rollout(walker: base.Walker, policy: Policy, params: Any, x0: Array, *,
@@ -494,7 +550,7 @@ def compiled_rollout(walker: base.Walker, policy: Policy, params: Any, x0: Array
     fn, args, static = _prepare(walker, policy, params, x0, ground, seconds, None, math.inf,
                                 options, None, None)
     compiled = fn.lower(*args, **static).compile()
-    return lambda: compiled(*args)
+    return lambda: _cut_log(compiled(*args), options.max_impacts, batched=False)
 
 
 def outcome_name(code: int | Array) -> str:

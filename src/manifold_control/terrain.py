@@ -54,7 +54,9 @@ class Terrain(NamedTuple):
 
 
 def _segment(terrain: Terrain, x: Array) -> tuple[Array, Array]:
-    k = terrain.xs.shape[0]
+    # breakpoints past the last finite one are padding (:func:`pad`): the last real
+    # segment extrapolates beyond it, exactly as without the padding
+    k = jnp.sum(jnp.isfinite(terrain.xs))
     i = jnp.clip(jnp.searchsorted(terrain.xs, x, side="right") - 1, 0, k - 2)
     x0, x1 = terrain.xs[i], terrain.xs[i + 1]
     y0, y1 = terrain.ys[i], terrain.ys[i + 1]
@@ -78,16 +80,21 @@ def slope(phi: float) -> Terrain:
 
 
 def pad(terrain: Terrain, k: int) -> Terrain:
-    """Extend a terrain to k breakpoints without changing the ground (for batching)."""
+    """Extend a terrain (or a stack of them) to k breakpoints without changing the ground.
+
+    The extra breakpoints are at ``x = inf`` (heights: the last one's), which
+    :func:`height` and :func:`incline` skip: the ground, its extrapolation past both ends
+    and every number computed from it are those of the unpadded terrain. Used to batch
+    terrains of different lengths and to let terrains share compiled programs."""
     xs, ys = np.asarray(terrain.xs), np.asarray(terrain.ys)
-    extra = k - xs.shape[0]
+    extra = k - xs.shape[-1]
     if extra < 0:
-        raise ValueError(f"cannot pad a terrain of {xs.shape[0]} breakpoints down to {k}")
-    last_slope = (ys[-1] - ys[-2]) / (xs[-1] - xs[-2])
-    new_x = xs[-1] + np.arange(1, extra + 1, dtype=float)
-    new_y = ys[-1] + last_slope * (new_x - xs[-1])
-    return Terrain(jnp.asarray(np.concatenate([xs, new_x])),
-                   jnp.asarray(np.concatenate([ys, new_y])))
+        raise ValueError(f"cannot pad a terrain of {xs.shape[-1]} breakpoints down to {k}")
+    if extra == 0:
+        return terrain
+    widths = [(0, 0)] * (xs.ndim - 1) + [(0, extra)]
+    return Terrain(jnp.asarray(np.pad(xs, widths, constant_values=np.inf)),
+                   jnp.asarray(np.pad(ys, widths, mode="edge")))
 
 
 def stack(terrains: list[Terrain]) -> Terrain:
