@@ -295,7 +295,7 @@ def profile_ours(dt: float, seconds: float, batch: int, log) -> dict:
                                                       None, opt, 1e9)
         c0 = simulate._initial_carry(x, jnp.zeros(2))
         xs = jnp.concatenate([jnp.asarray([0.3231, -0.2181, 1.4957, 1.8081]), jnp.zeros(2)])
-        cp = c0._replace(z=xs, z1=simulate._rk4(field, xs, dt), pending=jnp.ones((), bool))
+        cp = c0._replace(z=xs, z1=simulate.rk4(field, xs, dt), pending=jnp.ones((), bool))
 
         def res_keep(c):  # resolve, then restore the pending state so it can repeat
             return resolve(c)[0]._replace(z=c.z, z1=c.z1, pending=c.pending)

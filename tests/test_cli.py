@@ -1,8 +1,15 @@
-"""The command-line contract (DESIGN.md): command names, JSON keys, one-line errors."""
+"""The command-line contract (DESIGN.md): command names, JSON keys, one-line errors.
 
+Commands run in this process through ``cli.main`` (what the console script calls), with
+its output captured; the end-to-end tests through a subprocess are the ``passive`` one
+here, the bad-input ones below and those of ``test_reliability.py``."""
+
+import contextlib
+import io
 import json
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import pytest
 
@@ -10,10 +17,20 @@ from manifold_control import cli
 
 
 def run(*args, check=True):
-    proc = subprocess.run([sys.executable, "-m", "manifold_control.cli", *args],
-                          capture_output=True, text=True, timeout=600)
+    """``manifold-control ARGS`` in this process: its exit code, stdout and stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(list(args))
+    proc = SimpleNamespace(returncode=code, stdout=out.getvalue(), stderr=err.getvalue())
     if check:
         assert proc.returncode == 0, proc.stderr
+    return proc
+
+
+def run_subprocess(*args):
+    proc = subprocess.run([sys.executable, "-m", "manifold_control.cli", *args],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
     return proc
 
 
@@ -22,7 +39,7 @@ def run_json(*args):
 
 
 def test_passive_json_keys():
-    d = run_json("passive", "--slope", "-0.0525")
+    d = json.loads(run_subprocess("passive", "--slope", "-0.0525", "--json").stdout)
     assert {"fixed_point", "period", "step_length", "speed", "multipliers", "stable"} <= set(d)
     assert abs(d["period"] - 0.73446) < 1e-5
     assert d["multipliers"] == sorted(d["multipliers"], reverse=True)

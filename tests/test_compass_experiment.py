@@ -56,6 +56,20 @@ def test_quick_run_writes_every_file(quick_run):
                for d in descents.values())
 
 
+def test_profile_accounts_for_the_compilations(quick_run):
+    out, summary = quick_run
+    prof = json.load(open(os.path.join(out, "profile.json")))
+    assert prof["schema"] == 1
+    assert {"initial_ring", "shaping", "measure", "rough_terrain"} <= set(prof["phases"])
+    total = prof["total"]
+    # the run compiles its programs (or reads them back from the test run's cache)
+    assert total["compiles"] + total["cache_hits"] > 10
+    assert 0 < total["compile_s"] + total["trace_s"] < total["wall_s"]
+    assert total["wall_s"] == pytest.approx(summary["wall_s"]["total"], rel=0.05)
+    for phase in prof["phases"].values():
+        assert phase["other_s"] >= 0 and phase["compiles"] >= 0
+
+
 def test_resume_reaches_the_same_result(quick_run, tmp_path):
     out, summary = quick_run
     # a run interrupted after two rings: only those files survive

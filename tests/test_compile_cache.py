@@ -14,6 +14,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 STRESS = textwrap.dedent("""
     import os, sys, threading
     os.environ["MANIFOLD_CONTROL_JAX_CACHE"] = sys.argv[1]
@@ -57,3 +59,20 @@ def test_cache_survives_threads_and_concurrent_processes(tmp_path):
             assert p.returncode == 0, f"exit status {p.returncode}: {err[-2000:]}"
             assert int(out.strip()) >= 24  # the entries are on disk: later reads hit them
     assert len(os.listdir(cache)) >= 24
+
+
+def test_profile_counts_compilations_and_cache_hits():
+    import jax
+    import jax.numpy as jnp
+
+    from manifold_control import profiling
+
+    counter = profiling.counter()
+    before = counter.snapshot()
+    jax.jit(lambda x: jnp.sin(x) * 3.0 + 0.123456)(jnp.ones(7)).block_until_ready()
+    spent = counter.snapshot() - before
+    assert spent.compiles >= 1 and spent.compile_s > 0 and spent.trace_s > 0
+    d = spent.as_dict(wall_s=spent.compile_s + spent.trace_s + 1.0)
+    assert d["other_s"] == pytest.approx(1.0, abs=1e-3)
+    text = profiling.table({"total": d})
+    assert "compile s" in text.splitlines()[0] and text.splitlines()[1].startswith("total")

@@ -225,6 +225,13 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
                              f"{args.experiment}")
     config = spec.configure(config, **given)
     summary = spec.run(args.out, config, progress=not args.quiet, workers=args.workers)
+    if args.profile:
+        from manifold_control import profiling
+        from manifold_control.experiments import rundir
+
+        with open(os.path.join(args.out, rundir.PROFILE), encoding="utf-8") as fh:
+            prof = json.load(fh)
+        print(profiling.table({**prof["phases"], "total": prof["total"]}), file=sys.stderr)
     data = {"out": args.out, **summary}
     def text(d: dict) -> str:
         line = (f"{args.experiment} experiment written to {d['out']}: rings cover inclines "
@@ -467,6 +474,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "incline) with the iteration that crosses the most validation "
                         "terrains, instead of the paper's three iterations chosen from the "
                         "margins")
+    p.add_argument("--profile", action="store_true",
+                   help="print where the wall time went, per phase: XLA compilation, "
+                        "tracing, programs compiled, cache hits, the rest (also in "
+                        "OUT/profile.json, which every run writes)")
     p.add_argument("--workers", type=v.workers, default=None,
                    help="threads for independent walks (default: one per CPU core; the "
                         "result does not depend on it)")

@@ -86,15 +86,16 @@ def pad(terrain: Terrain, k: int) -> Terrain:
     :func:`height` and :func:`incline` skip: the ground, its extrapolation past both ends
     and every number computed from it are those of the unpadded terrain. Used to batch
     terrains of different lengths and to let terrains share compiled programs."""
-    xs, ys = np.asarray(terrain.xs), np.asarray(terrain.ys)
+    xs, ys = terrain
     extra = k - xs.shape[-1]
     if extra < 0:
         raise ValueError(f"cannot pad a terrain of {xs.shape[-1]} breakpoints down to {k}")
     if extra == 0:
         return terrain
     widths = [(0, 0)] * (xs.ndim - 1) + [(0, extra)]
-    return Terrain(jnp.asarray(np.pad(xs, widths, constant_values=np.inf)),
-                   jnp.asarray(np.pad(ys, widths, mode="edge")))
+    # jnp, not np: the terrain may be traced (a rollout inside a caller's jit)
+    return Terrain(jnp.pad(jnp.asarray(xs), widths, constant_values=jnp.inf),
+                   jnp.pad(jnp.asarray(ys), widths, mode="edge"))
 
 
 def stack(terrains: list[Terrain]) -> Terrain:

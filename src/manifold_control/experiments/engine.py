@@ -31,8 +31,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from manifold_control import profiling, walkers
 from manifold_control import terrain as terrain_mod
-from manifold_control import walkers
 from manifold_control.control import files, manifold
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import config as config_mod
@@ -181,6 +181,7 @@ class Experiment(rundir.RunDir):
 
     def _run(self) -> dict:
         t_start = time.perf_counter()
+        compiled_before = profiling.counter().snapshot()
         self.log("run started")
         with self.timed("initial_ring"):
             start, extra = self.initial_rings()
@@ -212,11 +213,20 @@ class Experiment(rundir.RunDir):
                    "figures": res.figures,
                    "wall_s": self.wall_s(time.perf_counter() - t_start)}
         terrain_mod.write_json_atomic(self.path("summary.json"), summary)
+        self._write_profile(profiling.counter().snapshot() - compiled_before,
+                            time.perf_counter() - t_start)
         from manifold_control.viz import report
 
         report.write_report(self.out)
         self.log("run finished")
         return summary
+
+    def _write_profile(self, total: profiling.Profile, wall_s: float) -> None:
+        """``profile.json``: this part's compilation and wall time, per phase and in all."""
+        phases = {name: prof.as_dict(self.phase_s.get(name, 0.0))
+                  for name, prof in self.phase_profile.items()}
+        terrain_mod.write_json_atomic(self.path(rundir.PROFILE), {
+            "schema": 1, "phases": phases, "total": total.as_dict(wall_s)})
 
     def cached_ring(self, name: str, build, **meta: Any) -> ring_mod.Ring:
         """``rings/NAME.npz`` of a previous run, or ``build()`` saved there."""

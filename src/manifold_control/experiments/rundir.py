@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from manifold_control import interrupts, simulate
+from manifold_control import interrupts, profiling, simulate
 from manifold_control import terrain as terrain_mod
 from manifold_control.analysis import limit_cycle, margins
 from manifold_control.control import files
@@ -52,6 +52,8 @@ from manifold_control.experiments import config as config_mod
 
 LOCK = ".lock"
 TIMINGS = "timings.json"
+#: compilation against the rest of the wall time, per phase of this part of the run
+PROFILE = "profile.json"
 #: name patterns of the temporary files of atomic writes (terrain.write_json_atomic,
 #: files.save_controller, the figures and GIFs)
 TEMPORARY = (".tmp-*", ".*.tmp")
@@ -208,6 +210,8 @@ class RunDir:
         self.workers = max(1, workers if workers is not None else len(os.sched_getaffinity(0)))
         self.phase_s: dict[str, float] = {}
         self._open_phases: dict[str, float] = {}
+        self._compiles = profiling.counter()
+        self.phase_profile: dict[str, profiling.Profile] = {}
         if os.path.exists(out) and not os.path.isdir(out):
             raise InputError(f"{out} exists and is not a directory")
         os.makedirs(out, exist_ok=True)
@@ -290,11 +294,15 @@ class RunDir:
 
         class _Timer:
             def __enter__(self):
+                self.before = run._compiles.snapshot()
                 run._open_phases[phase] = time.perf_counter()
 
             def __exit__(self, *exc):
                 t = run._open_phases.pop(phase)
                 run.phase_s[phase] = run.phase_s.get(phase, 0.0) + time.perf_counter() - t
+                spent = run._compiles.snapshot() - self.before
+                run.phase_profile[phase] = run.phase_profile.get(phase, profiling.Profile()) \
+                    + spent
                 run._save_timings()
 
         return _Timer()

@@ -195,20 +195,6 @@ class _Carry(NamedTuple):
     done: Array
 
 
-def _rk4(deriv: Callable, z: Any, h: Array) -> Any:
-    """One classical RK4 step of length h for a pytree state (the simulator's formula)."""
-
-    def ax(a, c, b):
-        return jax.tree_util.tree_map(lambda p, q: p + c * q, a, b)
-
-    k1 = deriv(z)
-    k2 = deriv(ax(z, 0.5 * h, k1))
-    k3 = deriv(ax(z, 0.5 * h, k2))
-    k4 = deriv(ax(z, h, k3))
-    return jax.tree_util.tree_map(
-        lambda z0, a, b, c, d: z0 + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d), z, k1, k2, k3, k4)
-
-
 def _forward(params, x0, ground, foot0, weights, *, walker, reward, n_steps, dt,
              max_step_time):
     n = walker.n_state
@@ -240,7 +226,7 @@ def _forward(params, x0, ground, foot0, weights, *, walker, reward, n_steps, dt,
 
     def partial_step(y0, h):
         """State after an RK4 step of length h from y0, and its derivative in h."""
-        return jax.jvp(lambda hh: _rk4(field, y0, hh), (h,), (jnp.ones_like(h),))
+        return jax.jvp(lambda hh: simulate.rk4(field, y0, hh), (h,), (jnp.ones_like(h),))
 
     def event_time(y0, y1, foot):
         g0, g1 = g_of(y0, foot), g_of(y1, foot)
@@ -253,13 +239,13 @@ def _forward(params, x0, ground, foot0, weights, *, walker, reward, n_steps, dt,
         return lax.fori_loop(0, _NEWTON_ITERS, newton, jnp.clip(dt * g0 / (g0 - g1), 0.0, dt))
 
     def plain(c, y1):
-        y_new, s_new = _rk4(linear_field, (c.y, c.s), dt)
+        y_new, s_new = simulate.rk4(linear_field, (c.y, c.s), dt)
         return y_new, s_new, c.foot, c.dfoot, c.t_last, c.n_imp
 
     def impact(c, y1):
         tau = event_time(c.y, y1, c.foot)
         # state and sensitivities at the event, its time held fixed
-        y_m, s_m = _rk4(linear_field, (c.y, c.s), tau)
+        y_m, s_m = simulate.rk4(linear_field, (c.y, c.s), tau)
         x_m = y_m[:n]
         f_minus = w_field * field(y_m) + (1.0 - w_field) * partial_step(c.y, tau)[1]
         g_x, g_p = jax.grad(lambda x, p: simulate.guard(walker, x, p, ground),
@@ -276,13 +262,13 @@ def _forward(params, x0, ground, foot0, weights, *, walker, reward, n_steps, dt,
         # the rest of the step at its end (velocities="step", exact for the RK4 rollout)
         s_p = s_p - (ew * w_field * field(y_p))[:, None] * tau_g[None, :]
         rest = dt - tau
-        y_end, s_end = _rk4(linear_field, (y_p, s_p), rest)
+        y_end, s_end = simulate.rk4(linear_field, (y_p, s_p), rest)
         v_end = partial_step(y_p, rest)[1]
         s_end = s_end - (ew * (1.0 - w_field) * v_end)[:, None] * tau_g[None, :]
         return y_end, s_end, foot_p, dfoot_p, c.t + tau, c.n_imp + 1
 
     def body(c: _Carry, _):
-        y1 = _rk4(field, c.y, dt)
+        y1 = simulate.rk4(field, c.y, dt)
         crossed = ((g_of(c.y, c.foot) > 0) & (g_of(y1, c.foot) <= 0) & walker.armed(y1[:n])
                    & ~c.done)
         y_new, s_new, foot_new, dfoot_new, t_last, n_imp = lax.cond(crossed, impact, plain,

@@ -1,0 +1,103 @@
+"""Where a run's time goes: compilation against execution, per phase (``--profile``).
+
+JAX reports every compilation through :mod:`jax.monitoring`: the time to trace a
+function to a jaxpr, to lower it, and XLA's backend compile; a program read back from the
+persistent compilation cache reports the compile time it saved instead. :class:`Counter`
+listens to those events for the whole process; :meth:`Counter.snapshot` taken at the
+start and the end of a phase gives the phase's :class:`Profile`: programs compiled, the
+seconds spent compiling and tracing, cache hits, and what remains of the wall time
+(execution and Python). Phases that run at the same time in threads (the two shaping
+branches) share the process's counters, so their compilations are attributed to
+whichever phases were open; the run's total is exact.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import asdict, dataclass
+
+import jax.monitoring
+
+_COMPILE = "/jax/core/compile/backend_compile_duration"
+_TRACE = "/jax/core/compile/jaxpr_trace_duration"
+_LOWER = "/jax/core/compile/jaxpr_to_mlir_module_duration"
+_CACHE_HIT = "/jax/compilation_cache/compile_time_saved_sec"
+
+
+@dataclass(frozen=True)
+class Profile:
+    """Compilation figures of a stretch of a run (differences of two snapshots)."""
+
+    compiles: int = 0  #: programs compiled by XLA
+    compile_s: float = 0.0  #: XLA's backend compile time, summed
+    trace_s: float = 0.0  #: tracing and lowering, summed
+    cache_hits: int = 0  #: programs read back from the persistent cache
+    cache_saved_s: float = 0.0  #: compile time those hits saved
+
+    def __sub__(self, other: Profile) -> Profile:
+        return Profile(*(a - b for a, b in zip(_values(self), _values(other), strict=True)))
+
+    def __add__(self, other: Profile) -> Profile:
+        return Profile(*(a + b for a, b in zip(_values(self), _values(other), strict=True)))
+
+    def as_dict(self, wall_s: float | None = None) -> dict:
+        """The figures, rounded, and with ``wall_s`` the rest (execution and Python)."""
+        d = {k: (round(v, 3) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+        if wall_s is not None:
+            d["wall_s"] = round(wall_s, 3)
+            d["other_s"] = round(max(wall_s - self.compile_s - self.trace_s, 0.0), 3)
+        return d
+
+
+def _values(p: Profile) -> tuple:
+    return (p.compiles, p.compile_s, p.trace_s, p.cache_hits, p.cache_saved_s)
+
+
+class Counter:
+    """Process-wide totals of JAX's compilation events (thread-safe)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._totals = {_COMPILE: [0, 0.0], _TRACE: [0, 0.0], _LOWER: [0, 0.0],
+                        _CACHE_HIT: [0, 0.0]}
+
+    def listen(self, event: str, seconds: float, **_: object) -> None:
+        """The :mod:`jax.monitoring` duration listener."""
+        total = self._totals.get(event)
+        if total is not None:
+            with self._lock:
+                total[0] += 1
+                total[1] += seconds
+
+    def snapshot(self) -> Profile:
+        """The totals so far."""
+        with self._lock:
+            t = {k: tuple(v) for k, v in self._totals.items()}
+        return Profile(compiles=t[_COMPILE][0], compile_s=t[_COMPILE][1],
+                       trace_s=t[_TRACE][1] + t[_LOWER][1], cache_hits=t[_CACHE_HIT][0],
+                       cache_saved_s=t[_CACHE_HIT][1])
+
+
+_counter: Counter | None = None
+_counter_lock = threading.Lock()
+
+
+def counter() -> Counter:
+    """The process's :class:`Counter`, registered with JAX on first use."""
+    global _counter
+    with _counter_lock:
+        if _counter is None:
+            _counter = Counter()
+            jax.monitoring.register_event_duration_secs_listener(_counter.listen)
+        return _counter
+
+
+def table(phases: dict[str, dict]) -> str:
+    """A plain-text table of per-phase profiles (:meth:`Profile.as_dict` with wall)."""
+    head = f"{'phase':<22}{'wall s':>9}{'compile s':>11}{'trace s':>9}{'programs':>10}" \
+           f"{'cache hits':>12}{'other s':>9}"
+    rows = [head]
+    for name, d in phases.items():
+        rows.append(f"{name:<22}{d['wall_s']:>9.1f}{d['compile_s']:>11.1f}{d['trace_s']:>9.1f}"
+                    f"{d['compiles']:>10d}{d['cache_hits']:>12d}{d['other_s']:>9.1f}")
+    return "\n".join(rows)
