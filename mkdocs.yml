@@ -31,6 +31,7 @@ nav:
       - Mean first-passage time: mfpt.md
       - Reliability: reliability.md
   - Benchmarks: benchmarks.md
+  - Speed: speed.md
 validation:
   nav:
     omitted_files: warn

@@ -23,6 +23,9 @@ import pytest  # noqa: E402
 import manifold_control  # noqa: E402, F401  (switches JAX to float64)
 
 assert jax.config.jax_enable_x64
+# in this process, also the small programs (eager operations, ~0.05 s each) that every
+# module compiles again after the clearing below
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.05)
 
 
 @pytest.fixture(scope="session")
