@@ -28,7 +28,8 @@ kept the walker from reaching its time bound: stuttering, not a gait).
 
 Everything is a pure JAX function: ``jit``-compiled with the walker, policy, reward and
 options static, differentiable in forward and reverse mode, and batched with
-:func:`rollout_batch`.
+:func:`rollout_batch`. Rollouts that differ only in their bounds (time, impact count)
+or in their terrain's length share one compiled program (:func:`_prepare`).
 """
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ class ZeroPolicy:
 
 @dataclass(frozen=True)
 class SimOptions:
-    """Integration and stopping options (static: changing them recompiles).
+    """Integration and stopping options (static: changing them recompiles, except
+    ``stop_after``, ``min_stride`` and ``max_impacts`` up to 64 of an ``early_exit``
+    rollout, which are passed as arrays or padded; see :func:`_prepare`).
 
     Attributes:
         dt: RK4 step (s).
