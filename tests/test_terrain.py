@@ -3,6 +3,7 @@
 import json
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -42,6 +43,23 @@ def test_padding_and_stacking_keep_the_ground():
     for i, g in enumerate((a, b)):
         gi = terrain.Terrain(st.xs[i], st.ys[i])
         np.testing.assert_allclose(terrain.height(gi, xs), terrain.height(g, xs), atol=1e-12)
+
+
+def test_padding_changes_no_number_even_past_the_ends_and_under_jit():
+    g = terrain.rough(2).to_arrays()
+    xs = jnp.linspace(float(g.xs[0]) - 3.0, float(g.xs[-1]) + 5.0, 400)
+    k = int(g.xs.shape[0])
+    padded = terrain.pad(g, 2 * k)
+    assert padded.xs.shape == (2 * k,) and bool(jnp.all(jnp.isinf(padded.xs[k:])))
+    # the same segment and formula inside, before and after the terrain (XLA may round
+    # the last bit differently for the two array sizes: one ulp has been seen)
+    same = dict(rtol=1e-15, atol=1e-16)
+    np.testing.assert_allclose(terrain.height(padded, xs), terrain.height(g, xs), **same)
+    np.testing.assert_allclose(terrain.incline(padded, xs), terrain.incline(g, xs), **same)
+    traced = jax.jit(lambda t, x: terrain.height(terrain.pad(t, 64), x))(g, xs)
+    np.testing.assert_allclose(traced, terrain.height(g, xs), **same)
+    with pytest.raises(ValueError, match="down to"):
+        terrain.pad(g, k - 1)
 
 
 def test_json_round_trip(tmp_path):

@@ -460,7 +460,8 @@ def _prepare(walker, policy, params, x0, ground, seconds, foot0, goal_x, options
     ``early_exit`` rollout's bounds (its time, impact count and loop length) are arrays
     and its impact log has a power-of-two capacity (at least the default 64 rows; the rows
     past ``max_impacts`` are cut off after the run); every terrain is padded to a power of
-    two of breakpoints (at least 16), which changes no number (:func:`terrain.pad`)."""
+    two of breakpoints (at least 16): the same segments and formulas, the last bit at most
+    differing (:func:`terrain.pad`)."""
     n_steps = int(math.ceil(seconds / options.dt - 1e-9))
     x0 = jnp.asarray(x0, dtype=jnp.float64)
     ground = terrain_mod.pad(ground, _bucket(int(ground.xs.shape[-1]), 16))

@@ -83,9 +83,10 @@ def pad(terrain: Terrain, k: int) -> Terrain:
     """Extend a terrain (or a stack of them) to k breakpoints without changing the ground.
 
     The extra breakpoints are at ``x = inf`` (heights: the last one's), which
-    :func:`height` and :func:`incline` skip: the ground, its extrapolation past both ends
-    and every number computed from it are those of the unpadded terrain. Used to batch
-    terrains of different lengths and to let terrains share compiled programs."""
+    :func:`height` and :func:`incline` skip: every height comes from the same segment
+    and formula as on the unpadded terrain, past both ends too (XLA may round the last
+    bit differently for the other array size). Used to batch terrains of different
+    lengths and to let terrains share compiled programs."""
     xs, ys = terrain
     extra = k - xs.shape[-1]
     if extra < 0:
