@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -64,10 +65,27 @@ def test_profile_accounts_for_the_compilations(quick_run):
     total = prof["total"]
     # the run compiles its programs (or reads them back from the test run's cache)
     assert total["compiles"] + total["cache_hits"] > 10
-    assert 0 < total["compile_s"] + total["trace_s"] < total["wall_s"]
+    # (compile and trace seconds are summed over threads: no bound by the wall time)
+    assert total["compile_s"] + total["cache_saved_s"] > 0 and total["trace_s"] > 0
     assert total["wall_s"] == pytest.approx(summary["wall_s"]["total"], rel=0.05)
     for phase in prof["phases"].values():
         assert phase["other_s"] >= 0 and phase["compiles"] >= 0
+
+
+def test_reproduce_profile_prints_the_table(quick_run, tmp_path, capsys):
+    from manifold_control import cli
+
+    out, summary = quick_run
+    copy = str(tmp_path / "copy")
+    shutil.copytree(out, copy)
+    # the finished run resumes from its pieces; --profile prints this part's table
+    assert cli.main(["reproduce", "compass", "--quick", "--out", copy, "--profile",
+                     "--quiet", "--json"]) == 0
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert lines[0].split()[:3] == ["phase", "wall", "s"] and lines[-1].startswith("total")
+    assert json.loads(captured.out)["coverage"] == summary["coverage"]
+    assert json.load(open(os.path.join(copy, "profile.json")))["schema"] == 1
 
 
 def test_resume_reaches_the_same_result(quick_run, tmp_path):
