@@ -29,6 +29,8 @@ nav:
       - Adding a walker: new-walker.md
   - Analysis:
       - Mean first-passage time: mfpt.md
+      - Sweeps over seeds: sweep.md
+      - Reproducibility: reproducibility.md
       - Reliability: reliability.md
   - Benchmarks: benchmarks.md
   - Speed: speed.md

@@ -10,8 +10,8 @@ import json
 import math
 import os
 
-#: keys whose values are timings, not results
-IGNORED = ("wall_s",)
+#: keys whose values are timings or the machine's description, not results
+IGNORED = ("wall_s", "platform")
 RTOL = 1e-6
 
 
@@ -24,7 +24,8 @@ def reference(name: str) -> dict:
 def differences(a, b, where: str = "") -> list[str]:
     """Where ``a`` and ``b`` (JSON values) differ, beyond :data:`RTOL` for numbers."""
     if isinstance(a, dict) and isinstance(b, dict):
-        out = [f"{where}: keys {sorted(set(a) ^ set(b))}"] if set(a) != set(b) else []
+        keys_a, keys_b = set(a) - set(IGNORED), set(b) - set(IGNORED)
+        out = [f"{where}: keys {sorted(keys_a ^ keys_b)}"] if keys_a != keys_b else []
         for k in sorted(set(a) & set(b)):
             if k not in IGNORED:
                 out += differences(a[k], b[k], f"{where}.{k}")

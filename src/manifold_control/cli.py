@@ -201,29 +201,16 @@ def cmd_walk(args: argparse.Namespace) -> None:
         f"{d['distance']:.2f} m in {d['time']:.2f} s"))
 
 
-#: ``reproduce`` options that belong to some experiments only (their ``configure``)
-EXPERIMENT_OPTIONS = ("batch", "eta_fraction", "u_max", "effort_form", "anchor")
-
-
 def cmd_reproduce(args: argparse.Namespace) -> None:
-    import dataclasses
-    import inspect
-
     from manifold_control.experiments import registry
 
     spec = registry.experiment(args.experiment)
     if args.out is None:
         args.out = os.path.join("runs", args.experiment + ("-quick" if args.quick else ""))
     v.check_output_dir(args.out, "--out")
-    config = spec.CONFIG.quick() if args.quick else spec.CONFIG()
-    config = dataclasses.replace(config, seed=args.seed)
-    given = {k: getattr(args, k) for k in EXPERIMENT_OPTIONS if getattr(args, k)}
-    accepted = inspect.signature(spec.configure).parameters
-    for name in given:
-        if name not in accepted:
-            raise UsageError(f"--{name.replace('_', '-')} does not apply to reproduce "
-                             f"{args.experiment}")
-    config = spec.configure(config, **given)
+    config = registry.build_config(
+        args.experiment, quick=args.quick, seed=args.seed,
+        options={k: getattr(args, k) for k in registry.EXPERIMENT_OPTIONS})
     summary = spec.run(args.out, config, progress=not args.quiet, workers=args.workers)
     if args.profile:
         from manifold_control import profiling
@@ -242,6 +229,33 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
             line += (f" (descents only: "
                      f"{d['rough_terrain_descent_stats']['composite']['success_rate']:.0%})")
         return line + f"; {d['wall_s']['total']:.0f} s"
+
+    _emit(args, data, text)
+
+
+def cmd_sweep(args: argparse.Namespace) -> None:
+    from manifold_control.experiments import registry, sweep
+
+    if args.out is None:
+        args.out = os.path.join("runs", f"sweep-{args.experiment}"
+                                + ("-quick" if args.quick else ""))
+    v.check_output_dir(args.out, "--out")
+    data = sweep.run(args.experiment, args.seeds, args.out, quick=args.quick,
+                     options={k: getattr(args, k) for k in registry.EXPERIMENT_OPTIONS},
+                     backend=args.backend, address=args.address, processes=args.processes,
+                     threads=args.workers, progress=not args.quiet,
+                     bootstrap_seed=args.bootstrap_seed,
+                     compile_cache=not args.no_compile_cache)
+    data = {"out": args.out, **data}
+
+    def text(d: dict) -> str:
+        lines = [f"sweep of {d['experiment']} over {len(d['seeds'])} seeds written to "
+                 f"{d['out']}:"]
+        for name, st in d["statistics"].items():
+            lines.append(f"  {name:>26}: median {st['median']:.4g} (95% CI "
+                         f"{st['median_ci95'][0]:.4g} .. {st['median_ci95'][1]:.4g}), "
+                         f"range {st['min']:.4g} .. {st['max']:.4g}")
+        return "\n".join(lines)
 
     _emit(args, data, text)
 
@@ -346,6 +360,39 @@ def cmd_mfpt(args: argparse.Namespace) -> None:
 
 
 # --- parser ----------------------------------------------------------------------------------
+def _experiment_options(p: argparse.ArgumentParser) -> None:
+    """The experiment options of ``reproduce`` (and ``sweep``, which passes them on)."""
+    p.add_argument("--batch", type=v.count(1, MAX_SEARCH_BATCH, "a search batch"), default=0,
+                   help="candidates per round of the random search (default 1: the paper's)")
+    p.add_argument("--eta-fraction", type=v.bounded(0.0, 1.0, low_open=True,
+                                                    what="a step fraction"), default=None,
+                   help="RABBIT: gradient step as a fraction of |G| (default 0.001, the paper's)")
+    p.add_argument("--u-max", type=v.bounded(0.0, 1e4, low_open=True, what="u_max (N m)"),
+                   default=None,
+                   help="RABBIT: u_max of the reward, eq. 8, in N m (default 120, the paper's)")
+    p.add_argument("--effort-form", choices=EFFORT_FORMS, default=None,
+                   help="RABBIT: eq. 8's effort term: 'torque' (u.u/u_max^2)^3/6, the "
+                        "default, or 'printed' (u.u/u_max)^3/6 as typeset")
+    p.add_argument("--anchor", action="store_true",
+                   help="RABBIT: compose an anchor ring (HZD on the terrain's lowest "
+                        "incline) with the iteration that crosses the most validation "
+                        "terrains, instead of the paper's three iterations chosen from the "
+                        "margins")
+
+
+def _seeds(text: str) -> list[int]:
+    from manifold_control.experiments import sweep
+
+    try:
+        seeds = sweep.parse_seeds(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if max(seeds) >= v.SEED_LIMIT:
+        raise argparse.ArgumentTypeError(f"--seeds {text}: a seed is at most "
+                                         f"{v.SEED_LIMIT - 1}")
+    return seeds
+
+
 def build_parser() -> argparse.ArgumentParser:
     from manifold_control import walkers
     from manifold_control.experiments import checks, registry
@@ -458,22 +505,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run directory, resumed if it exists (default: runs/EXPERIMENT)")
     p.add_argument("--quick", action="store_true", help="a small run for tests and demos")
     p.add_argument("--seed", type=v.seed, default=0)
-    p.add_argument("--batch", type=v.count(1, MAX_SEARCH_BATCH, "a search batch"), default=0,
-                   help="candidates per round of the random search (default 1: the paper's)")
-    p.add_argument("--eta-fraction", type=v.bounded(0.0, 1.0, low_open=True,
-                                                    what="a step fraction"), default=None,
-                   help="RABBIT: gradient step as a fraction of |G| (default 0.001, the paper's)")
-    p.add_argument("--u-max", type=v.bounded(0.0, 1e4, low_open=True, what="u_max (N m)"),
-                   default=None,
-                   help="RABBIT: u_max of the reward, eq. 8, in N m (default 120, the paper's)")
-    p.add_argument("--effort-form", choices=EFFORT_FORMS, default=None,
-                   help="RABBIT: eq. 8's effort term: 'torque' (u.u/u_max^2)^3/6, the "
-                        "default, or 'printed' (u.u/u_max)^3/6 as typeset")
-    p.add_argument("--anchor", action="store_true",
-                   help="RABBIT: compose an anchor ring (HZD on the terrain's lowest "
-                        "incline) with the iteration that crosses the most validation "
-                        "terrains, instead of the paper's three iterations chosen from the "
-                        "margins")
+    _experiment_options(p)
     p.add_argument("--profile", action="store_true",
                    help="print where the wall time went, per phase: XLA compilation, "
                         "tracing, programs compiled, cache hits, the rest (also in "
@@ -482,6 +514,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="threads for independent walks (default: one per CPU core; the "
                         "result does not depend on it)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    p = add("sweep", cmd_sweep, "run an experiment over many seeds (local processes or "
+            "Ray) and aggregate its headline figures with bootstrap intervals")
+    p.add_argument("experiment", choices=registry.experiment_names())
+    p.add_argument("--seeds", required=True, type=_seeds,
+                   help="A-B (inclusive), S, or a comma list of them, e.g. 0-15")
+    p.add_argument("--out", default=None,
+                   help="sweep directory, resumed if it exists (default: "
+                        "runs/sweep-EXPERIMENT); on shared storage for a Ray cluster")
+    p.add_argument("--quick", action="store_true", help="the experiment's small run")
+    _experiment_options(p)
+    p.add_argument("--backend", choices=("local", "ray"), default="local",
+                   help="local: spawned processes on this machine (default); ray: Ray tasks")
+    p.add_argument("--address", default=None,
+                   help="Ray cluster address (HOST:PORT, ray://HOST:PORT or auto); default: "
+                        "start a local Ray instance")
+    p.add_argument("--processes", type=v.workers, default=None,
+                   help="seeds run at once (local: processes; ray: the local instance's "
+                        "CPUs); default: one per CPU core")
+    p.add_argument("--workers", type=v.workers, default=None,
+                   help="threads of each seed's run (default: cores / processes; the "
+                        "result does not depend on it)")
+    p.add_argument("--bootstrap-seed", type=v.seed, default=0,
+                   help="seed of the bootstrap resampling of the intervals")
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="do not share compiled programs between seeds (OUT/.compile_cache)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")
     p.add_argument("--measure", action="store_true",

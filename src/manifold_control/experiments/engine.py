@@ -31,7 +31,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from manifold_control import profiling, walkers
+from manifold_control import machine, profiling, walkers
 from manifold_control import terrain as terrain_mod
 from manifold_control.control import files, manifold
 from manifold_control.control import ring as ring_mod
@@ -210,7 +210,7 @@ class Experiment(rundir.RunDir):
         summary = {"experiment": self.walker_name, "config": config_mod.to_dict(self.config),
                    **self.summary(res),
                    "rough_terrain": trials["showcase"], "rough_terrain_stats": trials["stats"],
-                   "figures": res.figures,
+                   "figures": res.figures, "platform": machine.describe(),
                    "wall_s": self.wall_s(time.perf_counter() - t_start)}
         terrain_mod.write_json_atomic(self.path("summary.json"), summary)
         self._write_profile(profiling.counter().snapshot() - compiled_before,

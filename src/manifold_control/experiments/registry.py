@@ -13,9 +13,12 @@ choices from these tables, so a new walker, controller or experiment is one entr
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
+import inspect
 from dataclasses import dataclass
 from types import ModuleType
+from typing import Any
 
 from manifold_control import simulate, walkers
 from manifold_control.errors import InputError
@@ -31,11 +34,30 @@ def experiment_names() -> tuple[str, ...]:
     return tuple(EXPERIMENTS)
 
 
+#: ``reproduce`` options that belong to some experiments only (their ``configure``)
+EXPERIMENT_OPTIONS = ("batch", "eta_fraction", "u_max", "effort_form", "anchor")
+
+
 def experiment(name: str) -> ModuleType:
     """The experiment module registered as ``name``."""
     if name not in EXPERIMENTS:
         raise InputError(f"unknown experiment {name!r} (choose from {', '.join(EXPERIMENTS)})")
     return importlib.import_module(EXPERIMENTS[name])
+
+
+def build_config(name: str, *, quick: bool = False, seed: int = 0,
+                 options: dict | None = None) -> Any:
+    """The configuration of experiment ``name``: its default (or ``quick()``) one with
+    ``seed`` and the experiment ``options`` (keys of :data:`EXPERIMENT_OPTIONS`; one that
+    does not apply to this experiment raises :class:`InputError`)."""
+    spec = experiment(name)
+    config = dataclasses.replace(spec.CONFIG.quick() if quick else spec.CONFIG(), seed=seed)
+    given = {k: v for k, v in (options or {}).items() if v}
+    accepted = inspect.signature(spec.configure).parameters
+    for key in given:
+        if key not in EXPERIMENT_OPTIONS or key not in accepted:
+            raise InputError(f"--{key.replace('_', '-')} does not apply to reproduce {name}")
+    return spec.configure(config, **given)
 
 
 def _passive(model: str):

@@ -13,7 +13,8 @@ import numpy as np
 from manifold_control import terrain as terrain_mod
 
 
-def _save(fig, path: str) -> str:
+def save_png(fig, path: str) -> str:
+    """Write ``fig`` to ``path`` (PNG) atomically and close it; returns ``path``."""
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}")
@@ -55,7 +56,7 @@ def passive_sweep(sweep, path: str) -> str:
     ax[1].set(xlabel="incline φ (rad)", ylabel="step length (m)", title="step length")
     for a in ax:
         a.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def walk_overlay(result, path: str, *, every: float = 0.12, title: str = "") -> str:
@@ -91,7 +92,7 @@ def walk_overlay(result, path: str, *, every: float = 0.12, title: str = "") -> 
     ax.legend(loc="upper right", bbox_to_anchor=(1.0, -0.12), borderaxespad=0.0, fontsize=8,
               frameon=False)
     ax.grid(alpha=0.25)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def margins_plot(entries: Sequence[dict], path: str, *, passive: tuple | None = None,
@@ -123,7 +124,7 @@ def margins_plot(entries: Sequence[dict], path: str, *, passive: tuple | None = 
     ax.set(ylabel="incline φ (rad)", xlabel=xlabel, title=_numbered(path, title))
     ax.grid(alpha=0.3)
     _legend_outside(ax, fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def manifold_projections(rings: Sequence, pairs: Sequence[tuple[int, int, str]], path: str,
@@ -154,7 +155,7 @@ def manifold_projections(rings: Sequence, pairs: Sequence[tuple[int, int, str]],
     fig.suptitle(_numbered(path, "PE centers of the rings (the manifolds)"))
     _legend_outside(axes[-1], fontsize=7, ncol=1 if len(rings) <= 16 else 2,
                     title="ring", title_fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def success_rates(names: Sequence[str], rates: Mapping[str, Sequence[float]], path: str, *,
@@ -174,4 +175,4 @@ def success_rates(names: Sequence[str], rates: Mapping[str, Sequence[float]], pa
     ax.grid(alpha=0.3, axis="y")
     if len(rates) > 1:
         _legend_outside(ax, fontsize=8, title="terrains", title_fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from manifold_control.viz.figures import _save
+from manifold_control.viz.figures import save_png
 
 
 def mfpt_vs_sigma(sweep: dict, path: str, *, title: str = "") -> str:
@@ -31,4 +31,4 @@ def mfpt_vs_sigma(sweep: dict, path: str, *, title: str = "") -> str:
                           f"({sweep['method']})")
     ax.grid(alpha=0.3, which="both")
     ax.legend()
-    return _save(fig, path)
+    return save_png(fig, path)

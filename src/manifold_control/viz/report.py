@@ -495,7 +495,7 @@ def render(run_dir: str, summary: dict | None, sweep: dict | None = None,
     add("headline", "Headline: the paper against this run",
         lambda: _headline_html(rows) if rows else "")
     add("sweep", "Sweep over seeds", lambda: _sweep_html(sweep) if sweep else "")
-    images = _images(run_dir, summary.get("figures") or [])
+    images = _images(run_dir, summary.get("figures") or (sweep or {}).get("figures") or [])
     add("figures", "Figures", lambda: _figures_html(run_dir, images) if images else "")
     ring_rows = _ring_rows(summary)
     add("rings", "Rings", lambda: _rings_html(run_dir, ring_rows) if ring_rows else "")
