@@ -103,6 +103,8 @@ def test_aggregate_writes_per_seed_values_statistics_and_the_figure(tmp_path):
     assert st["iqr"] == pytest.approx([0.075, 0.225])
     assert data["statistics"]["shaped_rings"]["max"] == 4.0
     assert data["platforms"] == [machine.describe()]
+    html = (tmp_path / "report.html").read_text()
+    assert 'id="figure-sweep"' in html and "composite_success" in html
     again = sweep.aggregate(str(tmp_path), "compass", tasks, elapsed_s=2.0)
     assert {**again, "wall_s": None} == {**data, "wall_s": None}  # seeded bootstrap
 
@@ -180,3 +182,51 @@ def test_the_local_backend_spawns_workers_and_raises_a_tasks_error(tmp_path, mon
             pool.run(_square, [-1], progress=False, done=0, total=1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["1.txt", "2.txt", "3.txt"]
     assert (tmp_path / "3.txt").read_text() == "9"
+
+
+_ORPHAN_SCRIPT = '''
+import os, sys, time
+from manifold_control.experiments import backends
+
+def sleeper(task):
+    with open(os.path.join(sys.argv[1], f"{os.getpid()}.pid"), "w") as fh:
+        fh.write("")
+    time.sleep(120)
+
+if __name__ == "__main__":
+    with backends.open_backend("local", processes=2, tasks=2) as pool:
+        pool.run(sleeper, [0, 1], progress=False, done=0, total=2)
+'''
+
+
+def test_a_killed_sweep_leaves_no_worker_behind(tmp_path):
+    """SIGKILL the process running the local backend: its workers end too (they would
+    otherwise hold their seeds' locks)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "sweep_script.py"
+    script.write_text(_ORPHAN_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    deadline = time.monotonic() + 120
+    while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    pids = [int(p.stem) for p in tmp_path.glob("*.pid")]
+    assert len(pids) == 2
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+
+    def alive(pid):
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        with open(f"/proc/{pid}/stat") as fh:  # a zombie is not running
+            return fh.read().split(")")[-1].split()[0] != "Z"
+
+    deadline = time.monotonic() + 30
+    while any(alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(alive(p) for p in pids)

@@ -5,7 +5,8 @@ EXPERIMENT --seed S`` for every seed into ``DIR/seed_SSS/`` (every output of a r
 resumable as a run is), then aggregates the runs' headline figures
 (:func:`figures_of_merit`) into ``DIR/sweep.json``: per-seed values, median,
 inter-quartile range, min, max, mean, and seeded bootstrap 95% intervals of the median
-and of the mean; and ``DIR/sweep.png``, one panel per figure of merit.
+and of the mean; ``DIR/sweep.png``, one panel per figure of merit; and
+``DIR/report.html``.
 
 * **Resuming.** A seed whose ``summary.json`` exists is finished and not run again; an
   unfinished one resumes from its finished pieces. ``sweep.json`` is computed from the
@@ -243,10 +244,12 @@ def aggregate(out: str, experiment: str, tasks: Sequence[SeedTask], *,
             "platforms": platforms, "figures": [FIGURE],
             "wall_s": {"seeds_total": float(sum(r.get("wall_s", 0.0) for r in per_seed)),
                        "this_sweep": elapsed_s}}
+    from manifold_control.viz import report
     from manifold_control.viz import sweep as sweep_fig
 
     sweep_fig.plot_sweep(data, os.path.join(out, FIGURE))
     terrain_mod.write_json_atomic(os.path.join(out, SWEEP_JSON), data)
+    report.write_report(out)
     return data
 
 
