@@ -26,7 +26,15 @@ from manifold_control.analysis import limit_cycle, margins
 from manifold_control.control import files
 from manifold_control.control import manifold as mf
 from manifold_control.errors import InputError
-from manifold_control.experiments import checks, compass, rabbit, rabbit_gait, threelink, walking
+from manifold_control.experiments import (
+    backends,
+    checks,
+    compass,
+    rabbit,
+    rabbit_gait,
+    threelink,
+    walking,
+)
 
 FUZZ = settings(max_examples=60, deadline=timedelta(seconds=5), derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
@@ -49,7 +57,7 @@ WORK = [(simulate, "rollout"), (simulate, "rollout_batch"), (simulate, "compiled
         (limit_cycle, "sweep"), (compass, "run"), (rabbit, "run"),
         (rabbit_gait, "design_gait"), (rabbit_gait, "gait_report"),
         (rabbit_gait, "gait_figure"), (rabbit_gait, "gait_gif"), (checks, "gradcheck"),
-        (threelink, "run")]
+        (threelink, "run"), (backends, "open_backend")]
 
 
 @pytest.fixture(scope="module")
@@ -111,6 +119,9 @@ COMMANDS = {
     ("margins", "CONTROLLER"): ["--model", "--center", "--step", "--min", "--max"],
     ("reproduce", "compass", "--quick"): ["--out", "--seed", "--batch", "--workers"],
     ("reproduce", "rabbit", "--quick"): ["--eta-fraction", "--u-max", "--effort-form"],
+    ("sweep", "compass", "--quick", "--seeds", "0-1"): ["--seeds", "--out", "--processes",
+                                                        "--workers", "--bootstrap-seed",
+                                                        "--batch"],
     ("rabbit-gait",): ["--design", "--seed", "--maxiter", "--figure", "--gif"],
     ("gradcheck",): ["--model", "--directions", "--fd-scheme", "--seed"],
     ("terrain", "rough", "--out", "out/t.json"): ["--seed", "--out", "--start", "--extreme",
