@@ -570,6 +570,50 @@ def compiled_rollout(walker: base.Walker, policy: Policy, params: Any, x0: Array
     return lambda: _cut_log(compiled(*args), options.max_impacts, batched=False)
 
 
+class Piece(NamedTuple):
+    """The end of a rollout piece (:func:`piece_function`): what an environment step needs."""
+
+    outcome: Array
+    n_impacts: Array
+    time: Array
+    x: Array
+    foot: Array
+    value: Array
+    effort: Array
+    last_impact: Array  #: time of the piece's last heel strike (NaN if none)
+
+
+def pad_ground(ground: terrain_mod.Terrain) -> terrain_mod.Terrain:
+    """``ground`` padded as every rollout pads it (a power of two of breakpoints)."""
+    return terrain_mod.pad(ground, _bucket(int(ground.xs.shape[-1]), 16))
+
+
+def piece_function(walker: base.Walker, policy: Policy, *, seconds: float,
+                   options: SimOptions = SimOptions(), reward: Reward | None = None,
+                   batched: bool = False) -> Callable[[Any, Array, terrain_mod.Terrain, Array],
+                                                      Piece]:
+    """One compiled ``(params, x0, ground, foot0) -> Piece``: a rollout of ``seconds``
+    continuing from state ``x0`` and stance foot ``foot0`` (an early-exit rollout; the
+    same steps as :func:`rollout`), for calling many times at little cost (an
+    environment's step). ``ground`` is padded by :func:`pad_ground`. ``batched``: every
+    argument has a leading batch axis (``vmap``)."""
+    n_steps = int(math.ceil(seconds / options.dt - 1e-9))
+    limits = limits_for(n_steps, options)
+    opts = dataclasses.replace(options, early_exit=True, record=False, stop_after=0,
+                               min_stride=SimOptions.min_stride,
+                               max_impacts=_bucket(max(options.max_impacts, 1), 1))
+
+    def one(params, x0, ground, foot0):
+        r = _rollout(params, x0, ground, foot0, jnp.asarray(math.inf), limits, walker=walker,
+                     policy=policy, n_steps=0, options=opts, reward=reward)
+        last = jnp.where(r.n_impacts > 0,
+                         r.impacts.time[jnp.clip(r.n_impacts - 1, 0, opts.max_impacts - 1)],
+                         jnp.nan)
+        return Piece(r.outcome, r.n_impacts, r.time, r.x, r.foot, r.value, r.effort, last)
+
+    return jax.jit(jax.vmap(one) if batched else one)
+
+
 def outcome_name(code: int | Array) -> str:
     """Name of an outcome code (``RUNNING`` at the end of the time bound is ``success``)."""
     return base.OUTCOME_NAMES[int(code)]

@@ -1,0 +1,121 @@
+"""The Gymnasium environments: Gymnasium's own checker, the physics is the simulator's
+(an episode equals one ``simulate.rollout`` under the same torques), terminations and
+truncations, seeding, and the terrains the experiments use."""
+
+import math
+
+import gymnasium as gym
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import manifold_control.envs  # noqa: F401  (registers the environments)
+from manifold_control import simulate
+from manifold_control import terrain as terrain_mod
+from manifold_control.envs import SPECS, WalkerEnv
+from manifold_control.envs.walker_env import HeldAction
+from manifold_control.experiments import compass, rabbit, threelink
+
+
+def _slope(incline, length=4.0, tiles=4):
+    return terrain_mod.TileTerrain(
+        tuple(terrain_mod.Tile(length / tiles, incline) for _ in range(tiles)), runup=0.0)
+
+
+@pytest.mark.parametrize("model", sorted(SPECS))
+def test_gymnasium_checks_every_environment(model):
+    env = gym.make(SPECS[model].env_id, render_mode="rgb_array")
+    check_env(env.unwrapped, skip_render_check=False)
+    obs, info = env.reset(seed=3)
+    assert obs.shape == env.observation_space.shape and obs.dtype == np.float64
+    assert env.action_space.high[0] == SPECS[model].torque_limit
+    frame = env.render()
+    assert frame.shape == (256, 480, 3) and frame.dtype == np.uint8 and frame.std() > 0
+
+
+@pytest.mark.parametrize("model, torque", [("compass", 0.3), ("rabbit", 0.0)])
+def test_an_episode_is_the_simulators_rollout(model, torque):
+    """Held torques, period after period, give the trajectory of one rollout under the
+    same torques, to round-off (the pieces end on the step grid)."""
+    ground = _slope(-0.05)
+    env = WalkerEnv(model, terrain=ground)
+    obs, _ = env.reset(seed=0)
+    u = np.full(env.action_space.shape, torque)
+    states = [obs]
+    for _ in range(250):
+        obs, _, terminated, truncated, info = env.step(u)
+        states.append(obs)
+        if terminated or truncated:
+            break
+    k = len(states) - 1
+    res = simulate.rollout(env.walker, HeldAction(env.walker.n_control), jnp.asarray(u),
+                           states[0], ground=ground.to_arrays(), seconds=k * env.control_period,
+                           foot0=jnp.array([ground.start_x, 0.0]),
+                           options=simulate.SimOptions(dt=env.dt))
+    assert simulate.outcome_name(res.outcome) in ("success", info["outcome"])
+    np.testing.assert_allclose(states[-1], np.asarray(res.x), rtol=1e-10, atol=1e-12)
+    assert info["steps"] == int(res.n_impacts) >= (model == "compass")  # compass: impacts
+    assert math.isclose(info["time"], float(res.time), abs_tol=1e-12)
+
+
+def test_falls_terminate_with_the_penalty_and_the_end_truncates():
+    env = WalkerEnv("compass", terrain=_slope(-0.0525, length=2.5), fall_penalty=7.0)
+    env.reset(seed=0)
+    total, steps = 0.0, 0
+    while True:  # the passive gait walks down its own slope to the end
+        _, reward, terminated, truncated, info = env.step(np.zeros(1))
+        total, steps = total + reward, steps + 1
+        if terminated or truncated:
+            break
+    assert truncated and not terminated and info["outcome"] == "success"
+    assert info["distance"] >= 2.5 and info["steps"] >= 4 and total > 2.0
+    env = WalkerEnv("compass", terrain=_slope(0.1), fall_penalty=7.0)  # uphill: it fails
+    env.reset(seed=0)
+    for _ in range(1000):
+        _, reward, terminated, truncated, info = env.step(np.zeros(1))
+        if terminated or truncated:
+            break
+    assert terminated and info["outcome"] in ("fall", "backwards") and reward < -6.0
+    env = WalkerEnv("compass", terrain=_slope(-0.0525, length=40.0), time_limit=0.5)
+    env.reset(seed=0)
+    for _ in range(100):
+        *_, terminated, truncated, info = env.step(np.zeros(1))
+        if terminated or truncated:
+            break
+    assert truncated and info["outcome"] == "time_limit" and info["time"] == pytest.approx(0.5)
+
+
+def test_reset_seeds_the_terrain_and_the_incline_can_be_observed():
+    env = WalkerEnv("compass", observe_incline=True)
+    env.reset(seed=5)
+    first = env._ground
+    env.reset(seed=5)
+    assert env._ground == first
+    env.reset(seed=6)
+    assert env._ground != first
+    obs, info = env.reset(seed=5, options={"terrain": _slope(-0.02)})
+    assert obs.shape == (5,) and obs[-1] == pytest.approx(-0.02) == info["incline"]
+
+
+def test_the_environments_walk_the_experiments_trial_terrains():
+    c = compass.CompassConfig().trials
+    assert SPECS["compass"].terrain == {"start": 0.0, "extreme": c.extreme, "step": c.step,
+                                        "length_range": (c.min_length, c.max_length)}
+    for model, trials in (("rabbit", rabbit.RabbitConfig().trials),
+                          ("threelink", threelink.ThreeLinkConfig().trials)):
+        assert SPECS[model].terrain == {
+            "start": 0.0, "extreme": trials.high, "step": trials.step,
+            "waypoints": (trials.high, trials.low, 0.0),
+            "length_range": (trials.min_length, trials.max_length)}
+    assert SPECS["compass"].reward.effort_weight == compass.CompassConfig().effort_weight
+    assert SPECS["threelink"].reward.u_max == threelink.ThreeLinkConfig().u_max
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ValueError, match="whole number"):
+        WalkerEnv("compass", control_period=0.005, dt=0.002)
+    with pytest.raises(ValueError, match="render_mode"):
+        WalkerEnv("compass", render_mode="human")
+    with pytest.raises(KeyError, match="no environment"):
+        WalkerEnv("hexapod")
