@@ -27,6 +27,7 @@ nav:
       - API: api.md
       - Walker contract: walker-contract.md
       - Adding a walker: new-walker.md
+      - Gymnasium environments: envs.md
   - Analysis:
       - Mean first-passage time: mfpt.md
       - Sweeps over seeds: sweep.md
