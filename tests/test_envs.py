@@ -89,11 +89,11 @@ def test_falls_terminate_with_the_penalty_and_the_end_truncates():
 def test_reset_seeds_the_terrain_and_the_incline_can_be_observed():
     env = WalkerEnv("compass", observe_incline=True)
     env.reset(seed=5)
-    first = env._ground
+    first = env.episodes.grounds[0]
     env.reset(seed=5)
-    assert env._ground == first
+    assert env.episodes.grounds[0] == first
     env.reset(seed=6)
-    assert env._ground != first
+    assert env.episodes.grounds[0] != first
     obs, info = env.reset(seed=5, options={"terrain": _slope(-0.02)})
     assert obs.shape == (5,) and obs[-1] == pytest.approx(-0.02) == info["incline"]
 
@@ -119,3 +119,37 @@ def test_bad_options_are_refused():
         WalkerEnv("compass", render_mode="human")
     with pytest.raises(KeyError, match="no environment"):
         WalkerEnv("hexapod")
+
+
+def test_the_vector_environment_steps_every_episode_as_the_plain_one():
+    from manifold_control.envs.vector import WalkerVectorEnv
+
+    ground = _slope(-0.0525, length=3.0)
+    vec = WalkerVectorEnv("compass", 3, terrain=ground)
+    obs, info = vec.reset(seed=0)
+    assert obs.shape == (3, 4) and vec.action_space.shape == (3, 1)
+    one = WalkerEnv("compass", terrain=ground)
+    single, _ = one.reset(seed=0)
+    torques = np.array([[0.0], [0.4], [-0.4]])
+    for _ in range(120):
+        obs, reward, terminated, truncated, info = vec.step(torques)
+        single, r, *_ = one.step(torques[0])
+        np.testing.assert_allclose(obs[0], single, rtol=1e-12, atol=1e-13)
+        assert reward[0] == pytest.approx(r, rel=1e-12, abs=1e-13)
+    assert info["steps"][0] >= 1
+
+
+def test_the_vector_environment_restarts_an_ended_episode_on_the_next_step():
+    from manifold_control.envs.vector import WalkerVectorEnv
+
+    vec = WalkerVectorEnv("compass", 2, terrain=_slope(0.1))  # uphill: both fail
+    first, _ = vec.reset(seed=1)
+    for _ in range(1000):
+        obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 1)))
+        if terminated.any():
+            break
+    i = int(np.flatnonzero(terminated)[0])
+    obs, reward, terminated, truncated, info = vec.step(np.zeros((2, 1)))
+    assert reward[i] == 0.0 and not terminated[i] and not truncated[i]
+    np.testing.assert_array_equal(obs[i], first[i])
+    assert info["time"][i] == 0.0 and info["outcome"][i] == "running"

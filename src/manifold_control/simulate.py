@@ -35,6 +35,7 @@ or in their terrain's length share one compiled program (:func:`_prepare`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -588,6 +589,7 @@ def pad_ground(ground: terrain_mod.Terrain) -> terrain_mod.Terrain:
     return terrain_mod.pad(ground, _bucket(int(ground.xs.shape[-1]), 16))
 
 
+@functools.lru_cache(maxsize=64)
 def piece_function(walker: base.Walker, policy: Policy, *, seconds: float,
                    options: SimOptions = SimOptions(), reward: Reward | None = None,
                    batched: bool = False) -> Callable[[Any, Array, terrain_mod.Terrain, Array],
@@ -596,7 +598,8 @@ def piece_function(walker: base.Walker, policy: Policy, *, seconds: float,
     continuing from state ``x0`` and stance foot ``foot0`` (an early-exit rollout; the
     same steps as :func:`rollout`), for calling many times at little cost (an
     environment's step). ``ground`` is padded by :func:`pad_ground`. ``batched``: every
-    argument has a leading batch axis (``vmap``)."""
+    argument has a leading batch axis (``vmap``). The same arguments (hashable) return
+    the same function, so that every environment of a walker shares one program."""
     n_steps = int(math.ceil(seconds / options.dt - 1e-9))
     limits = limits_for(n_steps, options)
     opts = dataclasses.replace(options, early_exit=True, record=False, stop_after=0,

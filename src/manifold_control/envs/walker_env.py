@@ -24,32 +24,21 @@ for the same torques in one piece (tested).
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
-import jax
-import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces
 
-from manifold_control import simulate, walkers
 from manifold_control import terrain as terrain_mod
-from manifold_control.envs import specs
+from manifold_control.envs.episodes import Episodes, HeldAction, draw_terrain
 
-#: outcomes that end an episode (terminated)
-FAILURES = ("fall", "backwards", "diverged", "no_impact")
+__all__ = ["HeldAction", "WalkerEnv"]
 
 
-@dataclass(frozen=True)
-class HeldAction:
-    """The policy ``u = params``: the action held over a control period."""
-
-    n_control: int
-
-    def __call__(self, params: Any, x: Any) -> Any:
-        return jnp.asarray(params, dtype=x.dtype)
+def load_terrain(terrain: Any) -> terrain_mod.TileTerrain | None:
+    """A ``TileTerrain``, a terrain JSON path, or ``None``."""
+    return terrain_mod.load(terrain) if isinstance(terrain, str) else terrain
 
 
 class WalkerEnv(gym.Env):
@@ -74,106 +63,45 @@ class WalkerEnv(gym.Env):
                  observe_incline: bool = False,
                  terrain: terrain_mod.TileTerrain | str | None = None,
                  render_mode: str | None = None):
-        self.spec_ = specs.get(model)
-        self.walker = walkers.get(model)
-        self.n_sub = round(control_period / dt)
-        if self.n_sub < 1 or not math.isclose(self.n_sub * dt, control_period, rel_tol=1e-9):
-            raise ValueError(f"control_period {control_period} s is not a whole number of "
-                             f"dt = {dt} s steps")
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode {render_mode!r}: only 'rgb_array' is supported")
-        self.control_period, self.dt, self.time_limit = control_period, dt, time_limit
-        self.fall_penalty, self.observe_incline = fall_penalty, observe_incline
+        self.episodes = Episodes(model, 1, control_period=control_period, dt=dt,
+                                 time_limit=time_limit, fall_penalty=fall_penalty,
+                                 observe_incline=observe_incline)
+        self.walker, self.control_period, self.dt = self.episodes.walker, control_period, dt
         self.render_mode = render_mode
-        self._fixed = terrain_mod.load(terrain) if isinstance(terrain, str) else terrain
-        self._policy = HeldAction(self.walker.n_control)
-        self._options = simulate.SimOptions(dt=dt, max_impacts=4)
-        self._piece = simulate.piece_function(self.walker, self._policy, seconds=control_period,
-                                              options=self._options,
-                                              reward=self.spec_.reward)
-        self._start = self.spec_.start_state()
-        limit = self.spec_.torque_limit
+        self._fixed = load_terrain(terrain)
+        limit = self.episodes.limit
         self.action_space = spaces.Box(-limit, limit, (self.walker.n_control,), np.float64)
-        n_obs = self.walker.n_state + int(observe_incline)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (n_obs,), np.float64)
-        self._ground: terrain_mod.TileTerrain | None = None
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.episodes.n_obs,),
+                                            np.float64)
+        self._started = False
 
-    # --- Gymnasium API ---------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """A new episode at the start of the run-up. ``options``: ``terrain`` (a
         ``TileTerrain`` or a JSON path) for this episode, ``state`` (a start state)."""
         super().reset(seed=seed)
         options = options or {}
-        ground = options.get("terrain", self._fixed)
-        if isinstance(ground, str):
-            ground = terrain_mod.load(ground)
+        ground = load_terrain(options.get("terrain", self._fixed))
         if ground is None:
-            ground = terrain_mod.rough(int(self.np_random.integers(2**31)),
-                                       **self.spec_.terrain)
-        self._ground = ground
-        self._arrays = ground.to_arrays()
-        self._padded = simulate.pad_ground(self._arrays)
-        start = options.get("state", self._start)
-        self._x = np.array(start, dtype=np.float64)
-        self._foot = np.array([ground.start_x, 0.0])
-        self._t = self._t_last = 0.0
-        self._steps = 0
-        self._outcome = "running"
-        return self._observation(), self._info()
+            ground = draw_terrain(self.episodes.spec, self.np_random)
+        self.episodes.begin(0, ground, options.get("state"))
+        self._started = True
+        return self.episodes.observation(0), self.episodes.info(0)
 
     def step(self, action):
-        if self._ground is None:
+        if not self._started:
             raise RuntimeError("call reset() before step()")
-        low, high = self.action_space.low, self.action_space.high
-        u = np.clip(np.asarray(action, dtype=np.float64).reshape(self.action_space.shape),
-                    low, high)
-        res = jax.device_get(self._piece(u, self._x, self._padded, self._foot))
-        if res.n_impacts:
-            self._t_last = self._t + float(res.last_impact)
-        self._t += float(res.time)
-        self._steps += int(res.n_impacts)
-        self._x, self._foot = res.x, res.foot
-        outcome = simulate.outcome_name(res.outcome)
-        if outcome == "success" and self._t - self._t_last > self._options.max_step_time:
-            outcome = "no_impact"
-        reward = float(res.value)
-        terminated = outcome in FAILURES
-        if terminated:
-            reward -= self.fall_penalty
-            self._outcome = outcome
-        truncated = False
-        if not terminated:
-            if float(self._foot[0]) >= self._ground.end_x:
-                truncated, self._outcome = True, "success"
-            elif self._t >= self.time_limit - 0.5 * self.dt:
-                truncated, self._outcome = True, "time_limit"
-        return self._observation(), reward, terminated, truncated, self._info()
+        reward, terminated, truncated = self.episodes.step(np.asarray(action)[None])
+        e = self.episodes
+        return (e.observation(0), float(reward[0]), bool(terminated[0]), bool(truncated[0]),
+                e.info(0))
 
     def render(self):
-        if self.render_mode != "rgb_array" or self._ground is None:
+        if self.render_mode != "rgb_array" or not self._started:
             return None
         from manifold_control.viz.frame import render_rgb
 
-        return render_rgb(self.walker, self._x, self._foot,
-                          self._ground, label=f"t = {self._t:.2f} s")
-
-    # --- helpers ---------------------------------------------------------------------
-    def _incline(self) -> float:
-        """The incline of the tile under the stance foot (the run-up: 0)."""
-        x, edge = float(self._foot[0]), 0.0
-        for tile in self._ground.tiles:
-            edge += tile.length
-            if x < edge:
-                return tile.incline if x >= 0.0 else 0.0
-        return self._ground.tiles[-1].incline
-
-    def _observation(self) -> np.ndarray:
-        obs = np.array(self._x, dtype=np.float64)
-        if self.observe_incline:
-            obs = np.append(obs, self._incline())
-        return obs
-
-    def _info(self) -> dict:
-        return {"outcome": self._outcome, "time": self._t,
-                "distance": float(self._foot[0]) - self._ground.start_x,
-                "steps": self._steps, "incline": self._incline()}
+        e = self.episodes
+        return render_rgb(self.walker, e.x[0], e.foot[0], e.grounds[0],
+                          label=f"t = {e.t[0]:.2f} s")
