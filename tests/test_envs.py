@@ -153,3 +153,22 @@ def test_the_vector_environment_restarts_an_ended_episode_on_the_next_step():
     assert reward[i] == 0.0 and not terminated[i] and not truncated[i]
     np.testing.assert_array_equal(obs[i], first[i])
     assert info["time"][i] == 0.0 and info["outcome"][i] == "running"
+
+
+def test_the_packages_controllers_are_policies_of_the_environments():
+    """The HZD controller (held for one RK4 step) walks RABBIT over flat ground in its
+    environment as it does in ``walking.walk``; batched observations give batched actions."""
+    from manifold_control.envs.policies import FeedbackPolicy, evaluate
+    from manifold_control.experiments import walking
+
+    walker, policy, params, x0 = walking.load_named_controller("hzd", "rabbit")
+    act = FeedbackPolicy(policy, params, walker.n_state)
+    np.testing.assert_allclose(act(x0), np.asarray(policy(params, jnp.asarray(x0))))
+    assert act(np.stack([x0, x0])).shape == (2, walker.n_control)
+    flat = _slope(0.0, length=3.0)
+    env = WalkerEnv("rabbit", control_period=2e-3, dt=2e-3)
+    scored = evaluate(env, act, [flat], state=x0)
+    assert scored["success_rate"] == 1.0 and scored["episodes"][0]["distance"] >= 3.0
+    assert walking.walk(walker, policy, params, x0, flat, record=False).outcome == "success"
+    passive = evaluate(WalkerEnv("rabbit"), lambda obs: np.zeros(4), [flat], state=x0)
+    assert passive["outcomes"] != {"success": 1}  # unactuated, RABBIT falls
