@@ -260,6 +260,27 @@ def cmd_sweep(args: argparse.Namespace) -> None:
     _emit(args, data, text)
 
 
+def cmd_baseline(args: argparse.Namespace) -> None:
+    from manifold_control.experiments import baseline
+
+    if args.out is None:
+        args.out = os.path.join("runs", f"baseline-{args.algo}-{args.model}-seed{args.seed}")
+    v.check_output_dir(args.out, "--out")
+    config = baseline.BaselineConfig(algo=args.algo, model=args.model,
+                                     budget_seconds=args.budget_seconds, seed=args.seed,
+                                     n_envs=args.envs, eval_terrains=args.eval_terrains)
+    data = {"out": args.out, **baseline.run(args.out, config, progress=not args.quiet)}
+
+    def text(d: dict) -> str:
+        rates = ", ".join(f"{k} {t['success_rate']:.0%} of {t['n']}"
+                          for k, t in d["trials"].items())
+        return (f"{args.algo} on {args.model} written to {d['out']}: {d['simulated_seconds']:.0f} "
+                f"simulated s of training; trial terrains: {rates}; "
+                f"{d['wall_s']['total']:.0f} s")
+
+    _emit(args, data, text)
+
+
 def cmd_margins(args: argparse.Namespace) -> None:
     from manifold_control.analysis import margins
     from manifold_control.experiments import walking
@@ -541,6 +562,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-compile-cache", action="store_true",
                    help="do not share compiled programs between seeds (OUT/.compile_cache)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("baseline", cmd_baseline, "train and evaluate a reinforcement-learning baseline "
+            "(Stable-Baselines3) on a walker's environment and the experiment's trial terrains")
+    p.add_argument("algo", choices=("ppo", "sac"))
+    p.add_argument("--model", default="compass", choices=registry.experiment_names())
+    p.add_argument("--budget-seconds", type=v.bounded(0.0, 1e9, low_open=True,
+                                                      what="a budget of simulated seconds"),
+                   default=3600.0, help="simulated seconds of training experience")
+    p.add_argument("--seed", type=v.seed, default=0)
+    p.add_argument("--envs", type=v.count(1, 4096, "an episode count"), default=8,
+                   help="episodes trained at once (one batched rollout per step)")
+    p.add_argument("--eval-terrains", type=v.count(1, 10_000, "a terrain count"), default=None,
+                   help="walk only the first N trial terrains of each kind (default: all)")
+    p.add_argument("--out", default=None,
+                   help="run directory (default: runs/baseline-ALGO-MODEL-seedN)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
 
     p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")
     p.add_argument("--measure", action="store_true",

@@ -162,11 +162,12 @@ class CompassExperiment(engine.Experiment):
         return terrain_mod.rough(t.showcase_seed, extreme=t.extreme, step=t.step,
                                  length_range=(t.min_length, t.max_length))
 
-    def trial_terrains(self):
+    @classmethod
+    def trial_terrains(cls, config):
         """Round trips 0 -> extreme -> 0 and (``descents``) the descents 0 -> extreme of
         the same seeds."""
-        t = self.config.trials
-        kinds = self.trial_kinds if t.descents else self.trial_kinds[:1]
+        t = config.trials
+        kinds = cls.trial_kinds if t.descents else cls.trial_kinds[:1]
         return {kind: [terrain_mod.rough(t.first_seed + i, extreme=t.extreme, step=t.step,
                                          length_range=(t.min_length, t.max_length),
                                          waypoints=(t.extreme,) if kind == "descent" else None)
@@ -211,6 +212,9 @@ class CompassExperiment(engine.Experiment):
                           "multipliers": res.composite_measure.get("multipliers")},
             "rough_terrain_descent_stats": res.trials.get("descent_stats"),
             "branches_stopped": res.stopped}
+
+
+EXPERIMENT = CompassExperiment
 
 
 def run(out: str, config: CompassConfig = CompassConfig(), *, progress: bool = True,

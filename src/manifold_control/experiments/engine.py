@@ -155,8 +155,10 @@ class Experiment(rundir.RunDir):
     def showcase(self) -> terrain_mod.TileTerrain:
         raise NotImplementedError
 
-    def trial_terrains(self) -> dict[str, list[terrain_mod.TileTerrain]]:
-        """``{kind: terrains}``, kinds from :attr:`trial_kinds`."""
+    @classmethod
+    def trial_terrains(cls, config: Any) -> dict[str, list[terrain_mod.TileTerrain]]:
+        """``{kind: terrains}`` of a configuration, kinds from :attr:`trial_kinds` (a
+        class method: the RL baseline walks the same terrains)."""
         raise NotImplementedError
 
     def terrains_info(self) -> dict:
@@ -316,7 +318,7 @@ class Experiment(rundir.RunDir):
         terrain_mod.save(self.path("rough_terrain.json"), showcase)
         walk = walking.walk(self.walker, comp.policy, comp.params, comp.x0, showcase,
                             dt=cfg.dt, name="composite")
-        grounds = self.trial_terrains()
+        grounds = self.trial_terrains(self.config)
         base, alias = self.baseline(), self.baseline_alias(singles)
         controllers = [comp] + ([] if alias else [base]) + [
             Controller.of_ring(name, ring) for name, ring in singles]

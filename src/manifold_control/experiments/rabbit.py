@@ -213,8 +213,9 @@ class RabbitExperiment(engine.Experiment):
     def showcase(self):
         return self.config.trials.terrain(self.config.trials.showcase_seed)
 
-    def trial_terrains(self):
-        t = self.config.trials
+    @classmethod
+    def trial_terrains(cls, config):
+        t = config.trials
         return {"random": [t.terrain(t.first_seed + i) for i in range(t.terrains)]}
 
     def terrains_info(self):
@@ -287,6 +288,9 @@ class RabbitExperiment(engine.Experiment):
                               name: c["crossed"] for name, c in res.candidates.items()},
                           "margins": res.composite_measure["margins"],
                           "multipliers": res.composite_measure.get("multipliers")}}
+
+
+EXPERIMENT = RabbitExperiment
 
 
 def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = True,

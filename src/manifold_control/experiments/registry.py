@@ -3,7 +3,8 @@
 The walkers' registry is :mod:`manifold_control.walkers`. The command line reads its
 choices from these tables, so a new walker, controller or experiment is one entry here.
 
-* An **experiment** is a module with ``run(out, config, *, progress, workers)``, a
+* An **experiment** is a module with ``run(out, config, *, progress, workers)``, its
+  engine class ``EXPERIMENT`` (whose ``trial_terrains(config)`` the RL baseline walks), a
   configuration class ``CONFIG`` (a frozen dataclass with a ``quick()`` variant) and
   ``configure(config, **options)``, which applies the command line's experiment options
   (and refuses the ones that do not apply).

@@ -96,6 +96,9 @@ CONFIG = ThreeLinkConfig
 configure = rabbit.configure  #: the same command-line options as RABBIT's
 
 
+EXPERIMENT = ThreeLinkExperiment
+
+
 def run(out: str, config: ThreeLinkConfig = ThreeLinkConfig(), *, progress: bool = True,
         workers: int | None = None) -> dict:
     """Run (or resume) the whole three-link experiment into ``out``; returns the summary."""

@@ -1,0 +1,230 @@
+"""The reinforcement-learning baseline: PPO or SAC (Stable-Baselines3) on a walker's
+environment, scored on the very trial terrains of ``reproduce``.
+
+``manifold-control baseline ppo --model compass --budget-seconds S --seed N --out DIR``
+trains for ``S`` seconds of *simulated* experience (environment steps times the control
+period) on the walker's rough-terrain distribution (:mod:`manifold_control.envs`), then
+walks the trained policy (deterministic actions) over the experiment's trial terrains
+(the same seeds as ``reproduce``) through the environment, and writes:
+
+* ``DIR/policy.npz``: the policy network's weights and a JSON metadata record (schema,
+  algorithm, walker, layer sizes, action scale): arrays only, never a pickle;
+* ``DIR/summary.json``: success rate and mean distance per trial kind, simulated seconds
+  and environment steps used for training, wall time, the configuration;
+* ``DIR/learning_curve.png``: the distance walked per training episode against the
+  simulated seconds of experience.
+
+Stable-Baselines3 and torch are an extra: ``pip install "manifold-control[rl]"`` (only
+``torch==2.13.0`` installs the CPU build on the machines this project is measured on).
+Training runs many episodes at once in one batched rollout per step
+(:class:`~manifold_control.envs.episodes.Episodes` behind Stable-Baselines3's ``VecEnv``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from manifold_control import machine
+from manifold_control import terrain as terrain_mod
+from manifold_control.envs import WalkerEnv
+from manifold_control.envs.episodes import Episodes, draw_terrain
+from manifold_control.envs.policies import evaluate
+from manifold_control.errors import InputError
+from manifold_control.experiments import registry
+
+SCHEMA = 1
+ALGOS = ("ppo", "sac")
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """A baseline run: algorithm, walker, budget of simulated seconds, seed, episodes
+    trained at once, the control period, and how many trial terrains of each kind are
+    walked (``None``: all of ``reproduce``'s)."""
+
+    algo: str = "ppo"
+    model: str = "compass"
+    budget_seconds: float = 3600.0
+    seed: int = 0
+    n_envs: int = 8
+    control_period: float = 0.01
+    eval_terrains: int | None = None
+
+
+def _sb3():
+    try:
+        import stable_baselines3
+        import torch  # noqa: F401
+    except ImportError:
+        raise InputError("the RL baseline needs Stable-Baselines3 and torch: pip install "
+                         "\"manifold-control[rl]\"") from None
+    return stable_baselines3
+
+
+def _vec_env(config: BaselineConfig, curve: list):
+    """Stable-Baselines3's ``VecEnv`` over one batch of episodes; actions in [-1, 1]
+    scaled to the torque bound; every finished episode appended to ``curve`` as
+    ``(simulated seconds so far, distance, return)``."""
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+    class EpisodesVecEnv(VecEnv):
+        def __init__(self):
+            self.e = Episodes(config.model, config.n_envs, control_period=config.control_period,
+                              dt=2e-3, time_limit=60.0, fall_penalty=10.0,
+                              observe_incline=False)
+            obs = spaces.Box(-np.inf, np.inf, (self.e.n_obs,), np.float32)
+            act = spaces.Box(-1.0, 1.0, (self.e.walker.n_control,), np.float32)
+            self.render_mode = None
+            super().__init__(config.n_envs, obs, act)
+            self.rngs = [np.random.default_rng([config.seed, i]) for i in range(self.num_envs)]
+            self.returns = np.zeros(self.num_envs)
+            self.sim_s = 0.0
+
+        def _obs(self):
+            return np.stack([self.e.observation(i) for i in range(self.num_envs)]).astype(
+                np.float32)
+
+        def reset(self):
+            for i in range(self.num_envs):
+                self.e.begin(i, draw_terrain(self.e.spec, self.rngs[i]))
+            self.returns[:] = 0.0
+            return self._obs()
+
+        def step_async(self, actions):
+            self._actions = np.asarray(actions, dtype=np.float64) * self.e.limit
+
+        def step_wait(self):
+            reward, terminated, truncated = self.e.step(self._actions)
+            self.sim_s += self.num_envs * config.control_period
+            self.returns += reward
+            done = terminated | truncated
+            infos = [{} for _ in range(self.num_envs)]
+            final = self._obs()
+            for i in np.flatnonzero(done):
+                info = self.e.info(int(i))
+                curve.append((self.sim_s, info["distance"], float(self.returns[i])))
+                infos[i] = {"terminal_observation": final[i],
+                            "TimeLimit.truncated": bool(truncated[i] and not terminated[i]),
+                            "episode": {"r": float(self.returns[i]), "l": 0}}
+                self.returns[i] = 0.0
+                self.e.begin(int(i), draw_terrain(self.e.spec, self.rngs[i]))
+            return self._obs(), reward.astype(np.float32), done, infos
+
+        def close(self):
+            pass
+
+        def get_attr(self, name, indices=None):
+            return [getattr(self, name)] * len(self._get_indices(indices))
+
+        def set_attr(self, name, value, indices=None):
+            setattr(self, name, value)
+
+        def env_method(self, name, *args, indices=None, **kwargs):
+            return [getattr(self, name)(*args, **kwargs)] * len(self._get_indices(indices))
+
+        def env_is_wrapped(self, wrapper_class, indices=None):
+            return [False] * len(self._get_indices(indices))
+
+    return EpisodesVecEnv()
+
+
+def _save_policy(path: str, learner, config: BaselineConfig, limit: float) -> None:
+    """The policy network's weights (arrays) and metadata (JSON), atomically."""
+    state = {k: v.detach().cpu().numpy() for k, v in learner.policy.state_dict().items()}
+    meta = {"schema": SCHEMA, "algo": config.algo, "model": config.model,
+            "action_scale": limit, "control_period": config.control_period,
+            "parameters": {k: list(v.shape) for k, v in state.items()}}
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, metadata=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+                 **{f"param/{k}": v for k, v in state.items()})
+    os.replace(tmp, path)
+
+
+def _learning_curve(path: str, curve: list, config: BaselineConfig) -> None:
+    import matplotlib.pyplot as plt
+
+    from manifold_control.viz.figures import save_png
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    if curve:
+        t, dist, _ = np.asarray(curve).T
+        ax.plot(t, dist, ".", ms=2, alpha=0.4, label="episodes")
+        k = max(1, len(dist) // 20)
+        smooth = np.convolve(dist, np.ones(k) / k, mode="valid")
+        ax.plot(t[k - 1:], smooth, "-", lw=2, label=f"mean of {k}")
+        ax.legend(fontsize=8)
+    ax.set(xlabel="simulated seconds of experience", ylabel="distance walked (m)",
+           title=f"{config.algo.upper()} on {config.model}, seed {config.seed}")
+    save_png(fig, path)
+
+
+def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
+    """Train and evaluate the baseline into ``out``; returns the summary. A directory
+    that holds this configuration's finished run returns its summary; one of another
+    configuration is refused."""
+    sb3 = _sb3()
+    if config.algo not in ALGOS:
+        raise InputError(f"unknown algorithm {config.algo!r} (choose from {', '.join(ALGOS)})")
+    experiment = registry.experiment(config.model)
+    os.makedirs(out, exist_ok=True)
+    cfg_path, summary_path = os.path.join(out, "config.json"), os.path.join(out, "summary.json")
+    if os.path.exists(cfg_path):
+        with open(cfg_path, encoding="utf-8") as fh:
+            if json.load(fh) != json.loads(json.dumps(asdict(config))):
+                raise InputError(f"--out {out}: holds a baseline run of another "
+                                 "configuration; use another --out")
+        if os.path.exists(summary_path):
+            with open(summary_path, encoding="utf-8") as fh:
+                return json.load(fh)
+    terrain_mod.write_json_atomic(cfg_path, asdict(config))
+    t0 = time.perf_counter()
+    curve: list = []
+    env = _vec_env(config, curve)
+    total = int(math.ceil(config.budget_seconds / config.control_period))
+    if config.algo == "ppo":
+        # a rollout of n_steps per episode per update: 256 (2048 steps with 8 episodes),
+        # fewer for a small budget; mini-batches of 64 where they divide it
+        n_steps = max(8, min(256, total // config.n_envs // 8 * 8))
+        rollout = n_steps * config.n_envs
+        learner = sb3.PPO("MlpPolicy", env, n_steps=n_steps,
+                          batch_size=64 if rollout % 64 == 0 else rollout, seed=config.seed,
+                          device="cpu", verbose=0)
+    else:
+        learner = sb3.SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0,
+                          learning_starts=min(1000, total // 2))
+    learner.learn(total_timesteps=total, progress_bar=False)
+    train_s = time.perf_counter() - t0
+    limit = env.e.limit
+    _save_policy(os.path.join(out, "policy.npz"), learner, config, limit)
+    _learning_curve(os.path.join(out, "learning_curve.png"), curve, config)
+
+    def act(obs):
+        return learner.predict(np.asarray(obs, np.float32), deterministic=True)[0] * limit
+
+    walk_env = WalkerEnv(config.model, control_period=config.control_period)
+    trials = {}
+    exp_config = experiment.CONFIG()
+    for kind, grounds in experiment.EXPERIMENT.trial_terrains(exp_config).items():
+        grounds = grounds[:config.eval_terrains] if config.eval_terrains else grounds
+        scored = evaluate(walk_env, act, grounds)
+        trials[kind] = {"success_rate": scored["success_rate"],
+                        "outcomes": scored["outcomes"], "n": scored["n"],
+                        "mean_distance": float(np.mean([r["distance"]
+                                                        for r in scored["episodes"]]))}
+    summary = {"schema": SCHEMA, "config": asdict(config), "trials": trials,
+               "trial_first_seed": exp_config.trials.first_seed,
+               "simulated_seconds": float(env.sim_s), "env_steps": int(learner.num_timesteps),
+               "episodes": len(curve), "figures": ["learning_curve.png"],
+               "platform": machine.describe(),
+               "wall_s": {"training": train_s, "total": time.perf_counter() - t0}}
+    terrain_mod.write_json_atomic(summary_path, summary)
+    return summary

@@ -1,0 +1,43 @@
+"""The RL baseline's command: a few hundred steps of PPO and SAC train, save arrays only,
+walk the experiment's trial terrains, resume and refuse another configuration."""
+
+import json
+
+import numpy as np
+import pytest
+
+from manifold_control import cli
+
+pytest.importorskip("stable_baselines3")
+
+
+def _run(argv, capsys):
+    rc = cli.main(argv)
+    out, err = capsys.readouterr()
+    return rc, out, err
+
+
+@pytest.mark.parametrize("algo", ["ppo", "sac"])
+def test_a_short_training_is_saved_and_scored_on_the_trial_terrains(algo, tmp_path, capsys):
+    out = tmp_path / algo
+    argv = ["baseline", algo, "--model", "compass", "--budget-seconds", "3", "--seed", "1",
+            "--envs", "4", "--eval-terrains", "2", "--out", str(out), "--json", "--quiet"]
+    rc, stdout, err = _run(argv, capsys)
+    assert rc == 0, err
+    s = json.loads(stdout)
+    assert set(s["trials"]) == {"round_trip", "descent"}
+    for kind in s["trials"].values():
+        assert kind["n"] == 2 and 0.0 <= kind["success_rate"] <= 1.0
+        assert sum(kind["outcomes"].values()) == 2 and kind["mean_distance"] > 0.0
+    assert 3.0 <= s["simulated_seconds"] <= 30.0 and s["env_steps"] >= 300
+    assert s["trial_first_seed"] == 1000 and s["config"]["algo"] == algo
+    with np.load(out / "policy.npz", allow_pickle=False) as z:  # arrays only
+        meta = json.loads(bytes(z["metadata"]).decode())
+        params = [k for k in z.files if k.startswith("param/")]
+        assert meta["schema"] == 1 and meta["action_scale"] == 20.0 and params
+        assert all(list(z[k].shape) == meta["parameters"][k[6:]] for k in params)
+    assert (out / "learning_curve.png").stat().st_size > 5000
+    rc, again, _ = _run(argv, capsys)  # finished: the same summary, nothing retrained
+    assert rc == 0 and json.loads(again) == s
+    rc, _, err = _run([*argv[:5], "4", *argv[6:]], capsys)
+    assert rc == 2 and "another configuration" in err and err.count("\n") == 1
