@@ -28,6 +28,7 @@ nav:
       - Walker contract: walker-contract.md
       - Adding a walker: new-walker.md
       - Gymnasium environments: envs.md
+      - RL baseline: rl-baseline.md
   - Analysis:
       - Mean first-passage time: mfpt.md
       - Sweeps over seeds: sweep.md
