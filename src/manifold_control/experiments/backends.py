@@ -96,8 +96,6 @@ class RayBackend:
                              "\"manifold-control[ray]\"") from None
         self.ray = ray
         self.threads = 1
-        if address:
-            _check_address(address)
         try:
             if address:
                 ray.init(address=address, log_to_driver=False, logging_level="ERROR")
@@ -137,14 +135,22 @@ class RayBackend:
         self.ray.shutdown()
 
 
-@contextlib.contextmanager
-def open_backend(name: str, *, address: str | None = None, processes: int | None = None,
-                 tasks: int = 1) -> Iterator[LocalBackend | RayBackend]:
-    """The backend ``name`` (``local`` or ``ray``), closed (Ray shut down) on exit."""
+def validate(name: str, address: str | None = None) -> None:
+    """Refuse an unknown backend, an ``address`` without Ray, or an address where nothing
+    answers (:class:`InputError`), without starting anything."""
     if name not in NAMES:
         raise InputError(f"unknown backend {name!r} (choose from {', '.join(NAMES)})")
     if address and name != "ray":
         raise InputError("--address applies to --backend ray only")
+    if address:
+        _check_address(address)
+
+
+@contextlib.contextmanager
+def open_backend(name: str, *, address: str | None = None, processes: int | None = None,
+                 tasks: int = 1) -> Iterator[LocalBackend | RayBackend]:
+    """The backend ``name`` (``local`` or ``ray``), closed (Ray shut down) on exit."""
+    validate(name, address)
     backend = LocalBackend(processes, tasks) if name == "local" else RayBackend(address,
                                                                                 processes)
     try:

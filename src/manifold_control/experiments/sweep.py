@@ -269,11 +269,12 @@ def run(experiment: str, seeds: Sequence[int], out: str, *, quick: bool = False,
     cache = os.path.join(out, CACHE) if compile_cache else None
     tasks = [SeedTask(experiment, s, quick, opts, out, threads, cache) for s in seeds]
     tasks[0].config()  # the options apply to this experiment
+    backends.validate(backend, address)
     check_out(out, experiment, tasks)
     todo = [t for t in tasks if not finished(t)]
-    with backends.open_backend(backend, address=address, processes=processes,
-                               tasks=len(todo)) as pool:
-        if todo:
+    if todo:  # a backend (a Ray instance) only when there is something to run
+        with backends.open_backend(backend, address=address, processes=processes,
+                                   tasks=len(todo)) as pool:
             os.makedirs(out, exist_ok=True)
             todo = [dataclasses.replace(t, threads=threads or pool.threads) for t in todo]
             pool.run(run_seed, todo, progress=progress, done=len(tasks) - len(todo),
