@@ -70,6 +70,12 @@ def test_profile_accounts_for_the_compilations(quick_run):
     assert total["wall_s"] == pytest.approx(summary["wall_s"]["total"], rel=0.05)
     for phase in prof["phases"].values():
         assert phase["other_s"] >= 0 and phase["compiles"] >= 0
+    # the simulated seconds of experience: the search's rollouts (3 starts x 20 steps of
+    # ~0.4 s per candidate) and the trials' walks, every phase's inside the total
+    phases = prof["phases"]
+    assert phases["shaping"]["simulated_s"] > 100 and phases["rough_terrain"]["simulated_s"] > 10
+    assert sum(p["simulated_s"] for p in phases.values()) == pytest.approx(
+        total["simulated_s"], rel=1e-9)
 
 
 def test_reproduce_profile_prints_the_table(quick_run, tmp_path, capsys):

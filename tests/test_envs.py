@@ -172,3 +172,27 @@ def test_the_packages_controllers_are_policies_of_the_environments():
     assert walking.walk(walker, policy, params, x0, flat, record=False).outcome == "success"
     passive = evaluate(WalkerEnv("rabbit"), lambda obs: np.zeros(4), [flat], state=x0)
     assert passive["outcomes"] != {"success": 1}  # unactuated, RABBIT falls
+
+
+def test_batched_scoring_equals_one_episode_at_a_time():
+    """``evaluate`` runs every terrain's episode at once; each equals the plain
+    environment's episode on its terrain stepped alone (outcome, steps, distance, return)."""
+    from manifold_control.envs.policies import evaluate
+
+    grounds = [terrain_mod.rough(s, **SPECS["compass"].terrain) for s in (3, 4, 5)]
+    env = WalkerEnv("compass")
+
+    def act(obs):  # a small feedback torque on the hip, different on every episode
+        return -2.0 * np.asarray(obs)[..., 3:4]
+
+    scored = evaluate(env, act, grounds)
+    assert scored["n"] == 3
+    for ground, row in zip(grounds, scored["episodes"], strict=True):
+        obs, info = env.reset(options={"terrain": ground})
+        total, done = 0.0, False
+        while not done:
+            obs, reward, terminated, truncated, info = env.step(act(obs))
+            total, done = total + reward, terminated or truncated
+        assert row["outcome"] == info["outcome"] and row["steps"] == info["steps"]
+        assert row["distance"] == pytest.approx(info["distance"], abs=1e-9)
+        assert row["return"] == pytest.approx(total, rel=1e-9, abs=1e-9)

@@ -209,3 +209,24 @@ def test_early_exit_gives_the_same_rollout(compass):
                                options=simulate.SimOptions(stop_after=5, max_impacts=8,
                                                            early_exit=True))
     np.testing.assert_allclose(np.asarray(c.x[0]), np.asarray(a.x), rtol=0, atol=1e-12)
+
+
+def test_simulated_seconds_are_counted_once_per_trajectory(compass):
+    """profiling's meter of experience: a rollout adds its end time, a batch the sum over
+    its lanes, and a rollout traced inside a compiled function nothing (its caller counts
+it)."""
+    from manifold_control import profiling
+
+    counter, x0 = profiling.counter(), compass.default_state()
+    before = counter.snapshot()
+    one = _run(compass, x0, seconds=1.5)
+    after_one = counter.snapshot()
+    assert after_one.simulated_s - before.simulated_s == pytest.approx(float(one.time))
+    batch = simulate.rollout_batch(compass, ZERO, None, jnp.stack([x0] * 3),
+                                   ground=terrain.slope(PHI), seconds=0.7)
+    after_batch = counter.snapshot()
+    assert float(np.sum(batch.time)) == pytest.approx(3 * 0.7, abs=0.03)
+    assert after_batch.simulated_s - after_one.simulated_s == pytest.approx(
+        float(np.sum(batch.time)))
+    jax.jit(lambda x: _run(compass, x, seconds=0.5).x)(x0)
+    assert counter.snapshot().simulated_s == after_batch.simulated_s

@@ -571,7 +571,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                       what="a budget of simulated seconds"),
                    default=3600.0, help="simulated seconds of training experience")
     p.add_argument("--seed", type=v.seed, default=0)
-    p.add_argument("--envs", type=v.count(1, 4096, "an episode count"), default=8,
+    p.add_argument("--envs", type=v.count(1, 4096, "an episode count"), default=64,
                    help="episodes trained at once (one batched rollout per step)")
     p.add_argument("--eval-terrains", type=v.count(1, 10_000, "a terrain count"), default=None,
                    help="walk only the first N trial terrains of each kind (default: all)")

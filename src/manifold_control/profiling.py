@@ -6,17 +6,23 @@ persistent compilation cache reports the compile time it saved instead. :class:`
 listens to those events for the whole process; :meth:`Counter.snapshot` taken at the
 start and the end of a phase gives the phase's :class:`Profile`: programs compiled, the
 seconds spent compiling and tracing, cache hits, and what remains of the wall time
-(execution and Python). Phases that run at the same time in threads (the two shaping
-branches) share the process's counters, so their compilations are attributed to
-whichever phases were open; the run's total is exact.
+(execution and Python), and the **simulated seconds** of every trajectory the phase
+integrated (:func:`record_simulated`: the experience a learner drew from the model, the
+figure the RL baseline's budget is compared with). Phases that run at the same time in
+threads (the two shaping branches) share the process's counters, so their compilations
+(and simulated seconds) are attributed to whichever phases were open; the run's total is
+exact.
 """
 
 from __future__ import annotations
 
 import threading
 from dataclasses import asdict, dataclass
+from typing import Any
 
+import jax
 import jax.monitoring
+import numpy as np
 
 _COMPILE = "/jax/core/compile/backend_compile_duration"
 _TRACE = "/jax/core/compile/jaxpr_trace_duration"
@@ -33,6 +39,8 @@ class Profile:
     trace_s: float = 0.0  #: tracing and lowering, summed
     cache_hits: int = 0  #: programs read back from the persistent cache
     cache_saved_s: float = 0.0  #: compile time those hits saved
+    #: simulated seconds of every trajectory integrated (summed over batch lanes)
+    simulated_s: float = 0.0
 
     def __sub__(self, other: Profile) -> Profile:
         return Profile(*(a - b for a, b in zip(_values(self), _values(other), strict=True)))
@@ -50,7 +58,7 @@ class Profile:
 
 
 def _values(p: Profile) -> tuple:
-    return (p.compiles, p.compile_s, p.trace_s, p.cache_hits, p.cache_saved_s)
+    return (p.compiles, p.compile_s, p.trace_s, p.cache_hits, p.cache_saved_s, p.simulated_s)
 
 
 class Counter:
@@ -60,6 +68,7 @@ class Counter:
         self._lock = threading.Lock()
         self._totals = {_COMPILE: [0, 0.0], _TRACE: [0, 0.0], _LOWER: [0, 0.0],
                         _CACHE_HIT: [0, 0.0]}
+        self._simulated = 0.0
 
     def listen(self, event: str, seconds: float, **_: object) -> None:
         """The :mod:`jax.monitoring` duration listener."""
@@ -69,13 +78,19 @@ class Counter:
                 total[0] += 1
                 total[1] += seconds
 
+    def add_simulated(self, seconds: float) -> None:
+        """Count ``seconds`` of simulated time (see :func:`record_simulated`)."""
+        with self._lock:
+            self._simulated += seconds
+
     def snapshot(self) -> Profile:
         """The totals so far."""
         with self._lock:
             t = {k: tuple(v) for k, v in self._totals.items()}
+            simulated = self._simulated
         return Profile(compiles=t[_COMPILE][0], compile_s=t[_COMPILE][1],
                        trace_s=t[_TRACE][1] + t[_LOWER][1], cache_hits=t[_CACHE_HIT][0],
-                       cache_saved_s=t[_CACHE_HIT][1])
+                       cache_saved_s=t[_CACHE_HIT][1], simulated_s=simulated)
 
 
 _counter: Counter | None = None
@@ -92,12 +107,27 @@ def counter() -> Counter:
         return _counter
 
 
+def record_simulated(end_times: Any) -> None:
+    """Count the simulated time of a finished rollout: ``end_times`` is its clock at the
+    end, () or (B,) for a batch (every trajectory starts at 0). A traced value (a rollout
+    inside a transformation: its caller records the result) is ignored.
+
+    Each trajectory counts once: the derivatives that forward or reverse mode carry
+    along it (Jacobians of the stride map, gradients of eq. 6) are information the model
+    gives for free and are not counted as extra experience.
+    """
+    if isinstance(end_times, jax.core.Tracer):
+        return
+    counter().add_simulated(float(np.sum(np.asarray(end_times, dtype=float))))
+
+
 def table(phases: dict[str, dict]) -> str:
     """A plain-text table of per-phase profiles (:meth:`Profile.as_dict` with wall)."""
     head = f"{'phase':<22}{'wall s':>9}{'compile s':>11}{'trace s':>9}{'programs':>10}" \
-           f"{'cache hits':>12}{'other s':>9}"
+           f"{'cache hits':>12}{'other s':>9}{'simulated s':>13}"
     rows = [head]
     for name, d in phases.items():
         rows.append(f"{name:<22}{d['wall_s']:>9.1f}{d['compile_s']:>11.1f}{d['trace_s']:>9.1f}"
-                    f"{d['compiles']:>10d}{d['cache_hits']:>12d}{d['other_s']:>9.1f}")
+                    f"{d['compiles']:>10d}{d['cache_hits']:>12d}{d['other_s']:>9.1f}"
+                    f"{d['simulated_s']:>13.1f}")
     return "\n".join(rows)

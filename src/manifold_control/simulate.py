@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array, lax
 
+from manifold_control import profiling
 from manifold_control import terrain as terrain_mod
 from manifold_control.walkers import base
 
@@ -527,7 +528,7 @@ def rollout(
     """
     fn, args, static = _prepare(walker, policy, params, x0, ground, seconds, foot0, goal_x,
                                 options, reward, None)
-    return _cut_log(fn(*args, **static), options.max_impacts, batched=False)
+    return _recorded(_cut_log(fn(*args, **static), options.max_impacts, batched=False))
 
 
 def rollout_batch(
@@ -557,8 +558,14 @@ def rollout_batch(
                                 options, reward, (batch_params, batch_ground))
     if compile_only:
         compiled = fn.lower(*args, **static).compile()
-        return lambda: _cut_log(compiled(*args), options.max_impacts, batched=True)
-    return _cut_log(fn(*args, **static), options.max_impacts, batched=True)
+        return lambda: _recorded(_cut_log(compiled(*args), options.max_impacts, batched=True))
+    return _recorded(_cut_log(fn(*args, **static), options.max_impacts, batched=True))
+
+
+def _recorded(result: Rollout) -> Rollout:
+    """``result``, its simulated time counted (:func:`profiling.record_simulated`)."""
+    profiling.record_simulated(result.time)
+    return result
 
 
 def compiled_rollout(walker: base.Walker, policy: Policy, params: Any, x0: Array, *,
@@ -568,7 +575,7 @@ def compiled_rollout(walker: base.Walker, policy: Policy, params: Any, x0: Array
     fn, args, static = _prepare(walker, policy, params, x0, ground, seconds, None, math.inf,
                                 options, None, None)
     compiled = fn.lower(*args, **static).compile()
-    return lambda: _cut_log(compiled(*args), options.max_impacts, batched=False)
+    return lambda: _recorded(_cut_log(compiled(*args), options.max_impacts, batched=False))
 
 
 class Piece(NamedTuple):

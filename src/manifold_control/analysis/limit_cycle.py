@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from manifold_control import simulate, terrain
+from manifold_control import profiling, simulate, terrain
 from manifold_control.walkers import base
 
 
@@ -95,7 +95,9 @@ def stride_map(walker: base.Walker, policy: simulate.Policy, params: Any, x: jax
         (x_post (n,) after the next impact, its time, the stance foot's displacement (2,));
         NaN when no heel strike happened or the walker fell.
     """
-    return _stride_jit(walker, policy, params, jnp.asarray(x, jnp.float64), ground, options)
+    stride = _stride_jit(walker, policy, params, jnp.asarray(x, jnp.float64), ground, options)
+    profiling.record_simulated(jnp.nan_to_num(stride[1]))
+    return stride
 
 
 def stride_jacobian(walker: base.Walker, policy: simulate.Policy, params: Any, x: jax.Array, *,

@@ -43,22 +43,44 @@ class FeedbackPolicy:
 
 def evaluate(env, act: Callable[[np.ndarray], Any], terrains: Sequence[terrain_mod.TileTerrain],
              *, state: Any = None, max_steps: int | None = None) -> dict:
-    """One episode of ``env`` (a :class:`~manifold_control.envs.WalkerEnv`) per terrain
-    under ``act(observation) -> action``; returns ``success_rate``, ``outcomes`` (counts),
-    ``n``, and per episode ``episodes`` (``outcome``, ``distance``, ``time``, ``steps``,
-    ``return``). ``state``: the start state (default: the environment's)."""
-    rows = []
-    for ground in terrains:
-        options = {"terrain": ground} | ({} if state is None else {"state": state})
-        obs, info = env.reset(options=options)
-        total, k = 0.0, 0
-        while max_steps is None or k < max_steps:
-            obs, reward, terminated, truncated, info = env.step(act(obs))
-            total, k = total + reward, k + 1
-            if terminated or truncated:
-                break
-        rows.append({"outcome": info["outcome"], "distance": info["distance"],
-                     "time": info["time"], "steps": info["steps"], "return": total})
+    """One episode per terrain, with the settings of ``env`` (a
+    :class:`~manifold_control.envs.WalkerEnv`: walker, control period, RK4 step, time
+    limit, fall penalty, observation), under ``act(observations) -> actions``; returns
+    ``success_rate``, ``outcomes`` (counts), ``n``, and per episode ``episodes``
+    (``outcome``, ``distance``, ``time``, ``steps``, ``return``). ``state``: the start
+    state (default: the environment's).
+
+    The episodes run together, one batched rollout piece per control period for all of
+    them (:class:`~manifold_control.envs.episodes.Episodes`), so ``act`` is given the
+    (n, n_obs) observations of every episode and returns (n, n_control) actions (or one
+    action for all); an episode that has ended is no longer scored.
+    """
+    from manifold_control.envs.episodes import Episodes
+
+    e, n = env.episodes, len(terrains)
+    many = Episodes(e.spec.model, n, control_period=e.control_period, dt=e.dt,
+                    time_limit=e.time_limit, fall_penalty=e.fall_penalty,
+                    observe_incline=e.observe_incline)
+    for i, ground in enumerate(terrains):
+        many.begin(i, ground, state)
+    running, totals, rows, k = np.ones(n, bool), np.zeros(n), [None] * n, 0
+    while running.any() and (max_steps is None or k < max_steps):
+        obs = np.stack([many.observation(i) for i in range(n)])
+        actions = np.array(np.broadcast_to(np.asarray(act(obs), dtype=np.float64),
+                                           (n, many.walker.n_control)))
+        actions[~running] = 0.0
+        reward, terminated, truncated = many.step(actions)
+        totals[running] += reward[running]
+        k += 1
+        for i in np.flatnonzero(running & (terminated | truncated)):
+            rows[i], running[i] = _row(many.info(int(i)), totals[i]), False
+    for i in np.flatnonzero(running):
+        rows[i] = _row(many.info(int(i)), totals[i])
     outcomes = Counter(r["outcome"] for r in rows)
     return {"success_rate": outcomes["success"] / max(len(rows), 1),
             "outcomes": dict(outcomes), "n": len(rows), "episodes": rows}
+
+
+def _row(info: dict, total: float) -> dict:
+    return {"outcome": info["outcome"], "distance": info["distance"], "time": info["time"],
+            "steps": info["steps"], "return": float(total)}

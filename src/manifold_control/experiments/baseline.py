@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass
 
@@ -52,7 +53,7 @@ class BaselineConfig:
     model: str = "compass"
     budget_seconds: float = 3600.0
     seed: int = 0
-    n_envs: int = 8
+    n_envs: int = 64
     control_period: float = 0.01
     eval_terrains: int | None = None
 
@@ -135,6 +136,26 @@ def _vec_env(config: BaselineConfig, curve: list):
     return EpisodesVecEnv()
 
 
+def _progress_bar(total: int, config: BaselineConfig, *, enabled: bool):
+    """A Stable-Baselines3 callback drawing a progress bar of environment steps (stderr)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    class Bar(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, desc=f"{config.algo} training", unit="step",
+                            unit_scale=True, file=sys.stderr, disable=not enabled)
+
+        def _on_step(self) -> bool:
+            self.bar.update(max(0, min(self.training_env.num_envs, total - self.bar.n)))
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return Bar()
+
+
 def _save_policy(path: str, learner, config: BaselineConfig, limit: float) -> None:
     """The policy network's weights (arrays) and metadata (JSON), atomically."""
     state = {k: v.detach().cpu().numpy() for k, v in learner.policy.state_dict().items()}
@@ -186,22 +207,29 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
             with open(summary_path, encoding="utf-8") as fh:
                 return json.load(fh)
     terrain_mod.write_json_atomic(cfg_path, asdict(config))
+    # one torch thread: on 2 cores beside JAX's threads, two made a 64x64 network's
+    # gradient step 16x slower (46 ms against 2.8 ms, mini-batch 64; docs/rl-baseline.md)
+    import torch
+
+    torch.set_num_threads(1)
     t0 = time.perf_counter()
     curve: list = []
     env = _vec_env(config, curve)
     total = int(math.ceil(config.budget_seconds / config.control_period))
     if config.algo == "ppo":
-        # a rollout of n_steps per episode per update: 256 (2048 steps with 8 episodes),
-        # fewer for a small budget; mini-batches of 64 where they divide it
-        n_steps = max(8, min(256, total // config.n_envs // 8 * 8))
-        rollout = n_steps * config.n_envs
+        # a rollout of n_steps per episode per update: 16384 steps in all, at most 256
+        # per episode (2048 with 8 episodes, 16384 with 64 or 256 at 64 each), fewer for
+        # a small budget; 32 mini-batches per epoch, Stable-Baselines3's ratio (2048 /
+        # 64): mini-batches of 64 with 8 episodes, 512 with 64 or more
+        n_steps = max(8, min(256, 16384 // config.n_envs, total // config.n_envs) // 8 * 8)
         learner = sb3.PPO("MlpPolicy", env, n_steps=n_steps,
-                          batch_size=64 if rollout % 64 == 0 else rollout, seed=config.seed,
-                          device="cpu", verbose=0)
+                          batch_size=max(n_steps * config.n_envs // 32, 8),
+                          seed=config.seed, device="cpu", verbose=0)
     else:
         learner = sb3.SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0,
                           learning_starts=min(1000, total // 2))
-    learner.learn(total_timesteps=total, progress_bar=False)
+    learner.learn(total_timesteps=total, progress_bar=False,
+                  callback=_progress_bar(total, config, enabled=progress))
     train_s = time.perf_counter() - t0
     limit = env.e.limit
     _save_policy(os.path.join(out, "policy.npz"), learner, config, limit)

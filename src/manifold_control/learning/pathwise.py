@@ -80,6 +80,7 @@ from jax import Array, lax
 
 from manifold_control import (
     _jax,  # noqa: F401  (float64 before any array is made)
+    profiling,
     simulate,
 )
 from manifold_control import terrain as terrain_mod
@@ -136,7 +137,7 @@ def _reverse(params, x0, ground, *, walker, reward, seconds, dt):
         res = simulate.rollout(walker, manifold.action, params._replace(gains=gains), x0,
                                ground=ground, seconds=seconds, options=_options(dt),
                                reward=reward)
-        return res.value, (res.n_impacts, res.outcome)
+        return res.value, (res.n_impacts, res.outcome, res.time)
 
     (val, aux), grad = jax.value_and_grad(v, has_aux=True)(params.gains)
     return val, grad, aux
@@ -161,8 +162,10 @@ def value_and_grad_reverse(walker: base.Walker, reward: simulate.Reward,
     Returns:
         ``(V, grad)``: () value and (N, n+1, m) gradient, shaped like ``params.gains``.
     """
-    val, grad, _ = _reverse(params, jnp.asarray(x0, jnp.float64), ground, walker=walker,
-                            reward=reward, seconds=float(seconds), dt=float(dt))
+    val, grad, (_, _, end) = _reverse(params, jnp.asarray(x0, jnp.float64), ground,
+                                      walker=walker, reward=reward, seconds=float(seconds),
+                                      dt=float(dt))
+    profiling.record_simulated(end)
     return val, grad
 
 
@@ -334,9 +337,11 @@ def forward_sensitivities(walker: base.Walker, reward: simulate.Reward,
     if velocities not in VELOCITIES:
         raise ValueError(f"velocities must be one of {tuple(VELOCITIES)}, got {velocities!r}")
     weights = jnp.array([*EVENT_TERMS[event_terms], VELOCITIES[velocities]])
-    return _forward_jit(params, jnp.asarray(x0, jnp.float64), ground, jnp.zeros(2), weights,
-                        walker=walker, reward=reward, n_steps=_n_steps(seconds, dt),
-                        dt=float(dt), max_step_time=_options(dt).max_step_time)
+    res = _forward_jit(params, jnp.asarray(x0, jnp.float64), ground, jnp.zeros(2), weights,
+                       walker=walker, reward=reward, n_steps=_n_steps(seconds, dt),
+                       dt=float(dt), max_step_time=_options(dt).max_step_time)
+    profiling.record_simulated(res.time)
+    return res
 
 
 def value_and_grad_forward(walker: base.Walker, reward: simulate.Reward,

@@ -1,0 +1,153 @@
+"""Manifold control against the RL baseline on the same walker (docs/rl-baseline.md).
+
+Reads finished ``reproduce`` runs (``--manifold``) and ``baseline`` runs
+(``--baseline``) of one walker and prints, per run and as the median over each method's
+seeds: success on each kind of trial terrain, the simulated seconds of experience used
+for learning, and the wall time.
+
+* Manifold control's experience is every trajectory its run simulated before the trials
+  (``profile.json``: the phases ``initial_ring``, ``shaping``, ``measure`` and
+  ``composite``: the searches or gradients, the relocations, the margins and the
+  composite's validation walks), each counted once; the Jacobians and gradients the
+  model also gives are not counted. The run must have been made in one part (a resumed
+  run's profile holds only its last part).
+* Its success is scored twice: by the experiment's own trials (``summary.json``) and,
+  with ``--env-score``, by the environment's episodes that score the baseline
+  (``envs.policies.evaluate``, the composite held for each 10 ms control period, from
+  the composite's start state): one scoring code for both families.
+
+    python benchmarks/rl_comparison.py --manifold runs/compass-s0 runs/compass-s1 \\
+        --baseline runs/ppo-compass-s0 runs/ppo-compass-s1 [--env-score] [--json FILE]
+
+``--budget RATIO`` prints instead the ``--budget-seconds`` that gives the baseline
+RATIO times the largest experience of the manifold runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+
+import numpy as np
+
+#: the phases of a run whose simulations are learning (the rest are trials and figures)
+LEARNING_PHASES = ("initial_ring", "shaping", "measure", "composite")
+
+
+def _load(path: str) -> dict:
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)
+
+
+def manifold_experience(run: str) -> float:
+    """Simulated seconds of the run's learning phases (``profile.json``)."""
+    phases = _load(os.path.join(run, "profile.json"))["phases"]
+    if any("simulated_s" not in phases.get(p, {}) for p in LEARNING_PHASES):
+        raise SystemExit(f"{run}: its profile.json has no simulated seconds of every "
+                         "learning phase (a resumed run, or one of an older version)")
+    return float(sum(phases[p]["simulated_s"] for p in LEARNING_PHASES))
+
+
+def env_score(run: str, model: str) -> dict[str, float]:
+    """The run's composite scored by the environment's episodes on the trial terrains."""
+    from manifold_control.envs import WalkerEnv
+    from manifold_control.envs.policies import FeedbackPolicy, evaluate
+    from manifold_control.experiments import registry, walking
+
+    experiment = registry.experiment(model)
+    exp_config = experiment.CONFIG()  # the trial terrains do not depend on the seed
+    walker, policy, params, x0 = walking.load_named_controller(
+        os.path.join(run, "composite.npz"), model)
+    act = FeedbackPolicy(policy, params, walker.n_state)
+    env = WalkerEnv(model)
+    return {kind: evaluate(env, act, grounds, state=np.asarray(x0))["success_rate"]
+            for kind, grounds in experiment.EXPERIMENT.trial_terrains(exp_config).items()}
+
+
+def manifold_row(run: str, score_in_env: bool) -> dict:
+    summary = _load(os.path.join(run, "summary.json"))
+    model = summary["experiment"]
+    success = {"round_trip" if key == "rough_terrain_stats" else "descent":
+               summary[key]["composite"]["success_rate"]
+               for key in ("rough_terrain_stats", "rough_terrain_descent_stats")
+               if key in summary}
+    row = {"method": "manifold control", "model": model, "seed": summary["config"]["seed"],
+           "success": success, "experience_s": manifold_experience(run),
+           "wall_s": summary["wall_s"]["total"], "run": run}
+    if score_in_env:
+        row["env_success"] = env_score(run, model)
+    return row
+
+
+def baseline_row(run: str) -> dict:
+    summary = _load(os.path.join(run, "summary.json"))
+    cfg = summary["config"]
+    return {"method": cfg["algo"].upper(), "model": cfg["model"], "seed": cfg["seed"],
+            "success": {kind: t["success_rate"] for kind, t in summary["trials"].items()},
+            "mean_distance": {kind: t["mean_distance"] for kind, t in summary["trials"].items()},
+            "experience_s": summary["simulated_seconds"], "wall_s": summary["wall_s"]["total"],
+            "run": run}
+
+
+def _pct(v: float | None) -> str:
+    return "—" if v is None else f"{100 * v:.0f}%"
+
+
+def table(rows: list[dict]) -> str:
+    """A Markdown table: every run, then each method's median over its seeds."""
+    kinds = sorted({k for r in rows for k in r["success"]}, key=lambda k: k != "round_trip")
+    env = any("env_success" in r for r in rows)
+    head = ["method", "seed", *kinds, *([f"{k} (env)" for k in kinds] if env else []),
+            "experience (sim s)", "wall (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+
+    def line(method, seed, success, env_success, experience, wall):
+        cells = [method, seed, *[_pct(success.get(k)) for k in kinds],
+                 *([_pct(env_success.get(k)) for k in kinds] if env else []),
+                 f"{experience:,.0f}", f"{wall:,.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+
+    for r in rows:
+        line(r["method"], str(r["seed"]), r["success"], r.get("env_success", {}),
+             r["experience_s"], r["wall_s"])
+    for method in dict.fromkeys(r["method"] for r in rows):
+        mine = [r for r in rows if r["method"] == method]
+        med = {k: float(np.median([r["success"][k] for r in mine if k in r["success"]]))
+               for k in kinds if any(k in r["success"] for r in mine)}
+        env_med = {k: float(np.median([r["env_success"][k] for r in mine
+                                       if k in r.get("env_success", {})]))
+                   for k in kinds if any(k in r.get("env_success", {}) for r in mine)}
+        line(f"**{method}, median of {len(mine)}**", "", med, env_med,
+             float(np.median([r["experience_s"] for r in mine])),
+             float(np.median([r["wall_s"] for r in mine])))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--manifold", nargs="+", default=[], help="reproduce run directories")
+    ap.add_argument("--baseline", nargs="*", default=[], help="baseline run directories")
+    ap.add_argument("--env-score", action="store_true",
+                    help="also score each composite by the environment's episodes")
+    ap.add_argument("--budget", type=float, metavar="RATIO",
+                    help="print the baseline's --budget-seconds for RATIO x the experience")
+    ap.add_argument("--json", metavar="FILE", help="write the rows to FILE")
+    args = ap.parse_args()
+    if args.budget is not None:
+        most = max(manifold_experience(r) for r in args.manifold)
+        print(math.ceil(args.budget * most))
+        return
+    rows = [manifold_row(r, args.env_score) for r in args.manifold]
+    rows += [baseline_row(r) for r in args.baseline]
+    if len({r["model"] for r in rows}) > 1:
+        raise SystemExit("the runs are of different walkers")
+    print(table(rows))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as fh:
+            json.dump(rows, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
