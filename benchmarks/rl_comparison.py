@@ -15,6 +15,9 @@ for learning, and the wall time.
   with ``--env-score``, by the environment's episodes that score the baseline
   (``envs.policies.evaluate``, the composite held for each 10 ms control period, from
   the composite's start state): one scoring code for both families.
+* The baseline is scored with its mean action (``summary.json``'s ``trials``) and with
+  actions sampled as in training (``trials_stochastic``; for runs made before that
+  figure existed, the saved ``policy.npz`` is scored again).
 
     python benchmarks/rl_comparison.py --manifold runs/compass-s0 runs/compass-s1 \\
         --baseline runs/ppo-compass-s0 runs/ppo-compass-s1 [--env-score] [--json FILE]
@@ -84,8 +87,16 @@ def manifold_row(run: str, score_in_env: bool) -> dict:
 def baseline_row(run: str) -> dict:
     summary = _load(os.path.join(run, "summary.json"))
     cfg = summary["config"]
+    sampled = summary.get("trials_stochastic")
+    if sampled is None:  # a run of an earlier version: score the saved policy
+        from manifold_control.experiments import baseline
+
+        meta, policy = baseline.load_policy(os.path.join(run, "policy.npz"))
+        sampled = baseline.score_policy(policy, baseline.BaselineConfig(**cfg),
+                                        meta["action_scale"], deterministic=False)
     return {"method": cfg["algo"].upper(), "model": cfg["model"], "seed": cfg["seed"],
             "success": {kind: t["success_rate"] for kind, t in summary["trials"].items()},
+            "sampled_success": {kind: t["success_rate"] for kind, t in sampled.items()},
             "mean_distance": {kind: t["mean_distance"] for kind, t in summary["trials"].items()},
             "experience_s": summary["simulated_seconds"], "wall_s": summary["wall_s"]["total"],
             "run": run}
@@ -99,29 +110,34 @@ def table(rows: list[dict]) -> str:
     """A Markdown table: every run, then each method's median over its seeds."""
     kinds = sorted({k for r in rows for k in r["success"]}, key=lambda k: k != "round_trip")
     env = any("env_success" in r for r in rows)
+    sampled = any("sampled_success" in r for r in rows)
     head = ["method", "seed", *kinds, *([f"{k} (env)" for k in kinds] if env else []),
+            *([f"{k} (sampled)" for k in kinds] if sampled else []),
             "experience (sim s)", "wall (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
 
-    def line(method, seed, success, env_success, experience, wall):
-        cells = [method, seed, *[_pct(success.get(k)) for k in kinds],
-                 *([_pct(env_success.get(k)) for k in kinds] if env else []),
-                 f"{experience:,.0f}", f"{wall:,.0f}"]
+    def line(method, seed, r):
+        cells = [method, seed, *[_pct(r["success"].get(k)) for k in kinds],
+                 *([_pct(r.get("env_success", {}).get(k)) for k in kinds] if env else []),
+                 *([_pct(r.get("sampled_success", {}).get(k)) for k in kinds]
+                   if sampled else []),
+                 f"{r['experience_s']:,.0f}", f"{r['wall_s']:,.0f}"]
         lines.append("| " + " | ".join(cells) + " |")
 
+    def median(mine, key):
+        found = [r[key] for r in mine if key in r]
+        return {k: float(np.median([f[k] for f in found if k in f])) for k in kinds
+                if any(k in f for f in found)}
+
     for r in rows:
-        line(r["method"], str(r["seed"]), r["success"], r.get("env_success", {}),
-             r["experience_s"], r["wall_s"])
+        line(r["method"], str(r["seed"]), r)
     for method in dict.fromkeys(r["method"] for r in rows):
         mine = [r for r in rows if r["method"] == method]
-        med = {k: float(np.median([r["success"][k] for r in mine if k in r["success"]]))
-               for k in kinds if any(k in r["success"] for r in mine)}
-        env_med = {k: float(np.median([r["env_success"][k] for r in mine
-                                       if k in r.get("env_success", {})]))
-                   for k in kinds if any(k in r.get("env_success", {}) for r in mine)}
-        line(f"**{method}, median of {len(mine)}**", "", med, env_med,
-             float(np.median([r["experience_s"] for r in mine])),
-             float(np.median([r["wall_s"] for r in mine])))
+        line(f"**{method}, median of {len(mine)}**", "", {
+            "success": median(mine, "success"), "env_success": median(mine, "env_success"),
+            "sampled_success": median(mine, "sampled_success"),
+            "experience_s": float(np.median([r["experience_s"] for r in mine])),
+            "wall_s": float(np.median([r["wall_s"] for r in mine]))})
     return "\n".join(lines)
 
 

@@ -37,6 +37,15 @@ def test_a_short_training_is_saved_and_scored_on_the_trial_terrains(algo, tmp_pa
         assert meta["schema"] == 1 and meta["action_scale"] == 20.0 and params
         assert all(list(z[k].shape) == meta["parameters"][k[6:]] for k in params)
     assert (out / "learning_curve.png").stat().st_size > 5000
+    # the saved arrays are the policy: rebuilt, it scores the terrains as the trained one
+    from manifold_control.experiments import baseline
+
+    meta, policy = baseline.load_policy(str(out / "policy.npz"))
+    config = baseline.BaselineConfig(**s["config"])
+    assert baseline.score_policy(policy, config, meta["action_scale"],
+                                 deterministic=True) == s["trials"]
+    assert baseline.score_policy(policy, config, meta["action_scale"],
+                                 deterministic=False) == s["trials_stochastic"]
     rc, again, _ = _run(argv, capsys)  # finished: the same summary, nothing retrained
     assert rc == 0 and json.loads(again) == s
     rc, _, err = _run([*argv[:5], "4", *argv[6:]], capsys)

@@ -170,6 +170,61 @@ def _save_policy(path: str, learner, config: BaselineConfig, limit: float) -> No
     os.replace(tmp, path)
 
 
+def load_policy(path: str):
+    """``(metadata, policy)`` of a saved ``policy.npz``: the Stable-Baselines3 policy
+    network rebuilt from its arrays (``policy.predict(obs, deterministic=...)`` gives
+    actions in [-1, 1]; multiply by ``metadata["action_scale"]`` for torques)."""
+    _sb3()
+    import torch
+    from gymnasium import spaces
+
+    from manifold_control import walkers
+
+    with np.load(path, allow_pickle=False) as z:
+        meta = json.loads(bytes(z["metadata"]).decode())
+        state = {k[len("param/"):]: torch.as_tensor(z[k]) for k in z.files
+                 if k.startswith("param/")}
+    walker = walkers.get(meta["model"])
+    obs = spaces.Box(-np.inf, np.inf, (walker.n_state,), np.float32)
+    act = spaces.Box(-1.0, 1.0, (walker.n_control,), np.float32)
+    if meta["algo"] == "ppo":
+        from stable_baselines3.common.policies import ActorCriticPolicy as Policy
+    else:
+        from stable_baselines3.sac.policies import SACPolicy as Policy
+    policy = Policy(obs, act, lambda _: 0.0)
+    policy.load_state_dict(state)
+    policy.set_training_mode(False)
+    return meta, policy
+
+
+def score_policy(policy, config: BaselineConfig, limit: float, *,
+                 deterministic: bool) -> dict:
+    """Per kind of trial terrain of the experiment (``reproduce``'s seeds): success rate,
+    outcomes, count and mean distance of ``policy`` (a Stable-Baselines3 policy, actions
+    in [-1, 1] times ``limit``) walking through the environment. ``deterministic``: the
+    mean action; otherwise actions sampled as in training, from torch's generator seeded
+    with the run's seed."""
+    import torch
+
+    experiment = registry.experiment(config.model)
+    env = WalkerEnv(config.model, control_period=config.control_period)
+    torch.manual_seed(config.seed)
+
+    def act(obs):
+        return policy.predict(np.asarray(obs, np.float32), deterministic=deterministic)[0] \
+            * limit
+
+    trials = {}
+    for kind, grounds in experiment.EXPERIMENT.trial_terrains(experiment.CONFIG()).items():
+        grounds = grounds[:config.eval_terrains] if config.eval_terrains else grounds
+        scored = evaluate(env, act, grounds)
+        trials[kind] = {"success_rate": scored["success_rate"],
+                        "outcomes": scored["outcomes"], "n": scored["n"],
+                        "mean_distance": float(np.mean([r["distance"]
+                                                        for r in scored["episodes"]]))}
+    return trials
+
+
 def _learning_curve(path: str, curve: list, config: BaselineConfig) -> None:
     import matplotlib.pyplot as plt
 
@@ -235,21 +290,11 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
     _save_policy(os.path.join(out, "policy.npz"), learner, config, limit)
     _learning_curve(os.path.join(out, "learning_curve.png"), curve, config)
 
-    def act(obs):
-        return learner.predict(np.asarray(obs, np.float32), deterministic=True)[0] * limit
-
-    walk_env = WalkerEnv(config.model, control_period=config.control_period)
-    trials = {}
-    exp_config = experiment.CONFIG()
-    for kind, grounds in experiment.EXPERIMENT.trial_terrains(exp_config).items():
-        grounds = grounds[:config.eval_terrains] if config.eval_terrains else grounds
-        scored = evaluate(walk_env, act, grounds)
-        trials[kind] = {"success_rate": scored["success_rate"],
-                        "outcomes": scored["outcomes"], "n": scored["n"],
-                        "mean_distance": float(np.mean([r["distance"]
-                                                        for r in scored["episodes"]]))}
+    trials = score_policy(learner.policy, config, limit, deterministic=True)
+    sampled = score_policy(learner.policy, config, limit, deterministic=False)
     summary = {"schema": SCHEMA, "config": asdict(config), "trials": trials,
-               "trial_first_seed": exp_config.trials.first_seed,
+               "trials_stochastic": sampled,
+               "trial_first_seed": experiment.CONFIG().trials.first_seed,
                "simulated_seconds": float(env.sim_s), "env_steps": int(learner.num_timesteps),
                "episodes": len(curve), "figures": ["learning_curve.png"],
                "platform": machine.describe(),
