@@ -55,18 +55,14 @@ def manifold_experience(run: str) -> float:
 
 def env_score(run: str, model: str) -> dict[str, float]:
     """The run's composite scored by the environment's episodes on the trial terrains."""
-    from manifold_control.envs import WalkerEnv
-    from manifold_control.envs.policies import FeedbackPolicy, evaluate
-    from manifold_control.experiments import registry, walking
+    from manifold_control.envs.policies import FeedbackPolicy
+    from manifold_control.experiments import baseline, walking
 
-    experiment = registry.experiment(model)
-    exp_config = experiment.CONFIG()  # the trial terrains do not depend on the seed
     walker, policy, params, x0 = walking.load_named_controller(
         os.path.join(run, "composite.npz"), model)
     act = FeedbackPolicy(policy, params, walker.n_state)
-    env = WalkerEnv(model)
-    return {kind: evaluate(env, act, grounds, state=np.asarray(x0))["success_rate"]
-            for kind, grounds in experiment.EXPERIMENT.trial_terrains(exp_config).items()}
+    scored = baseline.score_on_trials(model, act, state=np.asarray(x0))
+    return {kind: t["success_rate"] for kind, t in scored.items()}
 
 
 def manifold_row(run: str, score_in_env: bool) -> dict:

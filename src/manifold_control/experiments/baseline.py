@@ -206,18 +206,28 @@ def score_policy(policy, config: BaselineConfig, limit: float, *,
     with the run's seed."""
     import torch
 
-    experiment = registry.experiment(config.model)
-    env = WalkerEnv(config.model, control_period=config.control_period)
     torch.manual_seed(config.seed)
 
     def act(obs):
         return policy.predict(np.asarray(obs, np.float32), deterministic=deterministic)[0] \
             * limit
 
+    return score_on_trials(config.model, act, control_period=config.control_period,
+                           terrains=config.eval_terrains)
+
+
+def score_on_trials(model: str, act, *, control_period: float = 0.01,
+                    terrains: int | None = None, state=None) -> dict:
+    """Per kind of trial terrain of ``model``'s experiment (``reproduce``'s seeds; the
+    first ``terrains`` of each, or all): success rate, outcomes, count and mean distance
+    of the policy ``act(observations) -> torques`` walking through the environment
+    (:func:`~manifold_control.envs.policies.evaluate`), from ``state`` (default: the
+    environment's start state)."""
+    experiment = registry.experiment(model)
+    env = WalkerEnv(model, control_period=control_period)
     trials = {}
     for kind, grounds in experiment.EXPERIMENT.trial_terrains(experiment.CONFIG()).items():
-        grounds = grounds[:config.eval_terrains] if config.eval_terrains else grounds
-        scored = evaluate(env, act, grounds)
+        scored = evaluate(env, act, grounds[:terrains] if terrains else grounds, state=state)
         trials[kind] = {"success_rate": scored["success_rate"],
                         "outcomes": scored["outcomes"], "n": scored["n"],
                         "mean_distance": float(np.mean([r["distance"]
