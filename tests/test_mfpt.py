@@ -1,6 +1,7 @@
 """MFPT: Markov-chain algebra on chains known in closed form, the Monte Carlo interval's
 coverage, the mesh on toy stride maps, the compass gait (small case) and the CLI."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -157,6 +158,18 @@ def test_walk_bins_are_distributions_per_level():
 def passive(compass):
     strides = mfpt.Strides(compass, simulate.ZeroPolicy(1), None)
     return strides, mfpt.settle(strides, compass.default_state(), -0.05, count=15)
+
+
+def test_strides_on_threads_equal_one_thread(passive):
+    strides, x0 = passive
+    rng = np.random.default_rng(0)
+    x = x0 + 1e-2 * rng.standard_normal((strides.chunk + 30, x0.size))
+    ground = st.slope_ground(-0.05 + 0.02 * rng.standard_normal(x.shape[0]))
+    many = dataclasses.replace(strides, threads=2)(x, ground)
+    one = dataclasses.replace(strides, threads=1)(x, ground)
+    assert many.ok.any() and not many.ok.all()  # both kinds of row are compared
+    for a, b in zip(dataclasses.astuple(many), dataclasses.astuple(one), strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
 
 
 def test_passive_compass_mesh_inside_the_monte_carlo_interval(passive):

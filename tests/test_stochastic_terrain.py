@@ -32,6 +32,19 @@ def test_iid_bins_cover_the_distribution():
     assert phi0.tolist() == [-0.05] and p0.tolist() == [1.0]
 
 
+@pytest.mark.parametrize("model", [st.IidSlopes(-0.05, 0.01),
+                                   st.IidSlopes(-0.05, 0.01, lo=-0.06, hi=-0.045)])
+@pytest.mark.parametrize("n", [6, 10, 20])
+def test_iid_bins_have_the_distributions_mean_and_variance(model, n):
+    phi, p = model.bins(n)
+    dist = model._dist()
+    mean = np.dot(p, phi)
+    assert mean == pytest.approx(dist.mean(), abs=1e-12)
+    assert np.sqrt(np.dot(p, (phi - mean) ** 2)) == pytest.approx(dist.std(), rel=1e-12)
+    lo, hi = model._bounds()
+    assert np.all((phi >= lo) & (phi <= hi))
+
+
 def test_walk_stays_in_range_steps_by_delta_and_is_stationary():
     m = st.InclineWalk(-0.15, 0.0, 0.01, seed=2)
     lengths, idx = m.realize(np.random.default_rng(0), 50000)

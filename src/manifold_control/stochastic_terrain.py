@@ -125,8 +125,12 @@ class IidSlopes:
         """``n`` terrain bins: (inclines (n,), probabilities (n,) summing to 1).
 
         Equal-width bins over mean +- :data:`BIN_SPAN_SIGMAS` std (cut to [lo, hi]); each
-        bin's incline is its midpoint and its probability the distribution's mass in it,
-        the tails beyond going to the end bins.
+        bin's probability is the distribution's mass in it, the tails beyond going to the
+        end bins. The inclines are the bins' midpoints moved affinely about their mean so
+        that the bins have the distribution's mean and variance exactly: plain midpoints
+        have a larger variance (by about a bin width squared over 12, Sheppard's
+        correction: 2.6% more std with 10 bins over +-4 std), which acts as extra terrain
+        noise and biases a chain's MFPT low.
         """
         if self.std == 0 or n == 1:
             return np.array([float(self.mean)]), np.ones(1)
@@ -134,9 +138,15 @@ class IidSlopes:
         lo = max(a, self.mean - BIN_SPAN_SIGMAS * self.std)
         hi = min(b, self.mean + BIN_SPAN_SIGMAS * self.std)
         edges = np.linspace(lo, hi, n + 1)
-        cdf = self._dist().cdf(edges)
+        dist = self._dist()
+        cdf = dist.cdf(edges)
         cdf[0], cdf[-1] = 0.0, 1.0
-        return 0.5 * (edges[1:] + edges[:-1]), np.diff(cdf)
+        p = np.diff(cdf)
+        mid = 0.5 * (edges[1:] + edges[:-1])
+        mid_mean = float(p @ mid)
+        mid_std = math.sqrt(float(p @ (mid - mid_mean) ** 2))
+        shrink = float(dist.std()) / mid_std if mid_std > 0 else 1.0
+        return np.clip(float(dist.mean()) + shrink * (mid - mid_mean), a, b), p
 
     def to_json(self) -> dict:
         return {"schema": SCHEMA, "kind": self.kind, **asdict(self)}

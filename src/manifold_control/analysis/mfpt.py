@@ -27,9 +27,11 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,42 +66,51 @@ class StrideBatch:
 
 @dataclass(frozen=True)
 class Strides:
-    """Batched strides of one controller; batches are padded to ``chunk`` rows so that
-    every call reuses one compiled program."""
+    """Batched strides of one controller; batches are cut into pieces of ``chunk`` rows
+    (the last one padded) so that every call reuses one compiled program, and the pieces
+    run on ``threads`` threads at once (default: one per CPU core; a compiled call runs
+    without Python's lock, so the pieces of one batch use every core)."""
 
     walker: base.Walker
     policy: simulate.Policy
     params: Any
     dt: float = simulate.SimOptions().dt
     seconds: float = STRIDE_SECONDS
-    chunk: int = 512
+    chunk: int = 256
+    threads: int = field(default_factory=lambda: os.cpu_count() or 1)
 
     @property
     def options(self) -> simulate.SimOptions:
         return simulate.SimOptions(dt=self.dt, max_step_time=self.seconds, max_impacts=1,
                                    stop_after=1, early_exit=True)
 
+    def _piece(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
+        """One padded piece of at most ``chunk`` rows: its columns of :class:`StrideBatch`."""
+        rows = x.shape[0]
+        take = np.concatenate([np.arange(rows), np.full(self.chunk - rows, rows - 1)])
+        res = simulate.rollout_batch(
+            self.walker, self.policy, self.params, jnp.asarray(x[take]),
+            ground=terrain_mod.Terrain(jnp.asarray(xs[take]), jnp.asarray(ys[take])),
+            seconds=self.seconds + 2 * self.dt, options=self.options, batch_ground=True)
+        code = np.asarray(res.outcome)[:rows]
+        hit = np.asarray(res.n_impacts)[:rows] >= 1
+        ok = hit & (code == base.RUNNING)
+        code = np.where(~hit & (code == base.RUNNING), base.NO_IMPACT, code)
+        xp = np.asarray(res.impacts.x_post[:, 0])[:rows]
+        return (np.where(ok[:, None], xp, np.nan), ok, code,
+                np.where(ok, np.asarray(res.impacts.foot[:, 0, 0])[:rows], 0.0),
+                np.where(ok, np.asarray(res.impacts.time[:, 0])[:rows], 0.0))
+
     def __call__(self, x: np.ndarray, ground: Any) -> StrideBatch:
         """One stride from every row of ``x`` (B, n) on the matching ground (B, K)."""
         x = np.asarray(x, dtype=float)
         xs, ys = (np.asarray(a, dtype=float) for a in ground)
-        out = []
-        for s in range(0, x.shape[0], self.chunk):
-            e = min(s + self.chunk, x.shape[0])
-            pad = self.chunk - (e - s)
-            take = np.concatenate([np.arange(s, e), np.full(pad, e - 1)])
-            res = simulate.rollout_batch(
-                self.walker, self.policy, self.params, jnp.asarray(x[take]),
-                ground=terrain_mod.Terrain(jnp.asarray(xs[take]), jnp.asarray(ys[take])),
-                seconds=self.seconds + 2 * self.dt, options=self.options, batch_ground=True)
-            code = np.asarray(res.outcome)[: e - s]
-            hit = np.asarray(res.n_impacts)[: e - s] >= 1
-            ok = hit & (code == base.RUNNING)
-            code = np.where(~hit & (code == base.RUNNING), base.NO_IMPACT, code)
-            xp = np.asarray(res.impacts.x_post[:, 0])[: e - s]
-            out.append((np.where(ok[:, None], xp, np.nan), ok, code,
-                        np.where(ok, np.asarray(res.impacts.foot[:, 0, 0])[: e - s], 0.0),
-                        np.where(ok, np.asarray(res.impacts.time[:, 0])[: e - s], 0.0)))
+        cuts = [slice(s, s + self.chunk) for s in range(0, x.shape[0], self.chunk)]
+        if self.threads > 1 and len(cuts) > 1:
+            with ThreadPoolExecutor(min(self.threads, len(cuts))) as pool:
+                out = list(pool.map(lambda c: self._piece(x[c], xs[c], ys[c]), cuts))
+        else:
+            out = [self._piece(x[c], xs[c], ys[c]) for c in cuts]
         cols = [np.concatenate(c) for c in zip(*out, strict=True)]
         return StrideBatch(*cols)
 
@@ -294,11 +305,11 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
 
 
 def monte_carlo(strides: Strides, x0: Any, model: st.Model, *, walks: int = 1024,
-                step_cap: int = 10_000, batch: int | None = None, seed: int | None = None,
+                step_cap: int = 10_000, batch: int = 512, seed: int | None = None,
                 time_budget: float | None = None, progress: bool = False) -> MonteCarlo:
     """Monte Carlo MFPT of a controller from post-impact state ``x0`` on ``model``
-    (fresh terrain per walk, seeded by ``seed``, default the model's own)."""
-    batch = strides.chunk if batch is None else batch
+    (fresh terrain per walk, seeded by ``seed``, default the model's own; ``batch`` walks
+    at a time)."""
     grounds = _grounds_for(model, min(batch, walks))
 
     def step(x, feet, rng):
