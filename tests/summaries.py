@@ -13,6 +13,19 @@ import os
 #: keys whose values are timings or the machine's description, not results
 IGNORED = ("wall_s", "platform")
 RTOL = 1e-6
+#: what runs gained after the references were recorded (tested on their own): the MFPT
+#: phase's summary and configuration key, and its figure
+ADDED_KEYS = ("mfpt", "mfpt_std")
+ADDED_FIGURES = ("mfpt_sigma.png",)
+
+
+def without_added(summary: dict) -> dict:
+    """``summary`` less :data:`ADDED_KEYS` (top level and config) and
+    :data:`ADDED_FIGURES`: the part a reference recorded before them can be compared to."""
+    out = {k: v for k, v in summary.items() if k not in ADDED_KEYS}
+    out["config"] = {k: v for k, v in summary["config"].items() if k not in ADDED_KEYS}
+    out["figures"] = [f for f in summary["figures"] if f not in ADDED_FIGURES]
+    return out
 
 
 def reference(name: str) -> dict:

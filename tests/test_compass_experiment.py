@@ -206,9 +206,52 @@ def test_steadiness_from_skips_the_first_steps():
     assert random_search._unsteadiness(res, scale, 2) == pytest.approx(0.0)
 
 
+def test_quick_run_measures_the_mfpt_of_its_controllers(quick_run):
+    """The MFPT phase: every controller on both stated terrains, four on every sigma, each
+    a Monte Carlo estimate within its stride budget, cached, ranked, and the figure."""
+    from manifold_control.analysis import markov
+
+    out, summary = quick_run
+    m = summary["mfpt"]
+    cfg = compass.CompassConfig.quick()
+    # the initial ring is the zero policy exactly: the passive walker's row is its row
+    assert m["aliases"] == {"passive": "ring_start"}
+    rings = [r["name"] for r in summary["rings"]]
+    assert m["controllers"] == rings + ["composite"]
+    assert set(m["terrains"]) == {"iid", "walk"}
+    assert m["terrains"]["iid"]["terrain"]["std"] == cfg.mfpt_std
+    assert m["terrains"]["walk"]["terrain"]["lo"] == cfg.trials.extreme
+
+    def value(r):
+        return (np.inf if r["mfpt"] is None else r["mfpt"], r["ci_low"])
+
+    for table in m["terrains"].values():
+        rows = table["rows"]
+        assert value(rows[table["best_single"]]) == max(value(rows[n]) for n in rings)
+        above = sum(value(rows[n]) > value(rows["composite"]) for n in rings)
+        assert table["composite_rank"] == 1 + above
+    sigma_rows = m["sigma"]["rows"]
+    assert list(sigma_rows) == list(dict.fromkeys(
+        ["ring_start", m["terrains"]["iid"]["best_single"], "composite"]))
+    rows = [(r, cfg.mfpt.stride_budget) for t in m["terrains"].values()
+            for r in t["rows"].values()]
+    rows += [(r, cfg.mfpt.sigma_stride_budget) for rs in sigma_rows.values() for r in rs]
+    assert all(len(rs) == len(cfg.mfpt.sigmas) for rs in sigma_rows.values())
+    for r, budget in rows:
+        assert r["method"] == "montecarlo" and r["budget_hit"]
+        assert budget <= r["steps"] < budget + cfg.mfpt.walks_at_once
+        assert sum(r["outcomes"].values()) == r["walks"]
+        assert r["falls"] == r["walks"] - r["outcomes"]["budget"] - r["outcomes"].get("cap", 0)
+        est, lo, _ = markov.mfpt_interval(r["falls"], r["steps"])
+        assert r["ci_low"] == pytest.approx(lo) and value(r)[0] == pytest.approx(est)
+    assert "mfpt_sigma.png" in summary["figures"]
+    assert os.path.getsize(os.path.join(out, "mfpt_sigma.png")) > 0
+    assert len(os.listdir(os.path.join(out, "measurements", "mfpt"))) == len(rows)
+
+
 def test_quick_run_reproduces_the_reference_summary(quick_run):
     """The engine's compass spec gives the summary of the original pipeline."""
-    from summaries import differences, reference
+    from summaries import differences, reference, without_added
 
     _, summary = quick_run
-    assert differences(summary, reference("compass")) == []
+    assert differences(without_added(summary), reference("compass")) == []

@@ -102,6 +102,16 @@ def test_step_cap_and_time_budget_censor_walks():
     assert r.steps > 0 and r.outcomes == {"budget": 10}
 
 
+
+def test_stride_budget_stops_the_same_walks_every_time():
+    def run():
+        return mfpt.walks_until_failure(_bernoulli_step(0.01), np.zeros(1), walks=10**6,
+                                        batch=64, step_cap=10**6, seed=5, stride_budget=5000)
+    a, b = run(), run()
+    assert a.budget_hit and 5000 <= a.steps < 5000 + 64
+    assert (a.steps, a.falls, a.walks, a.outcomes) == (b.steps, b.falls, b.walks, b.outcomes)
+    assert a.outcomes["budget"] == 64 and a.falls == a.walks - 64 > 10
+
 def _toy_mesh_step(fail_bin=None, limit=np.inf):
     """Stride map x' = 0.5 x + incline on a 1-D state; fails in ``fail_bin``'s incline or
     when |x'| exceeds ``limit``."""

@@ -361,7 +361,8 @@ def cmd_mfpt(args: argparse.Namespace) -> None:
     strides = mfpt.Strides(walker, policy, params, dt=args.dt)
     kwargs = (dict(bins=args.bins, spacing=args.spacing, max_cells=args.max_cells)
               if args.method == "mesh" else
-              dict(walks=args.walks, step_cap=args.step_cap, time_budget=args.time_budget))
+              dict(walks=args.walks, step_cap=args.step_cap, time_budget=args.time_budget,
+                   stride_budget=args.stride_budget))
     data = {"controller": args.controller, "model": walker.name, "terrain": model.to_json(),
             **mfpt.estimate(strides, x0, model, method=args.method, progress=not args.quiet,
                             **kwargs)}
@@ -509,6 +510,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Monte Carlo: strides after which a walk stops (not a failure)")
     p.add_argument("--time-budget", type=v.seconds, default=None,
                    help="Monte Carlo: stop after this many seconds (walks under way count)")
+    p.add_argument("--stride-budget", type=v.count(1, 10**9, "a stride budget"), default=None,
+                   help="Monte Carlo: stop after this many strides (walks under way count; "
+                        "reproducible, unlike --time-budget)")
     p.add_argument("--bins", type=v.count(1, 1000, "a bin count"), default=20,
                    help="mesh: terrain bins")
     p.add_argument("--spacing", type=v.bounded(1e-3, 1e3, what="a mesh spacing"),

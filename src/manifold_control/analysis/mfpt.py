@@ -118,14 +118,20 @@ class Strides:
 def settle(strides: Strides, x0: Any, incline: float, count: int = 30) -> np.ndarray:
     """Post-impact state after ``count`` strides from ``x0`` on the constant ``incline``
     (the controller's cycle there, for a stable gait); ``x0`` when a stride fails."""
+    return settled(strides, x0, incline, count)[0]
+
+
+def settled(strides: Strides, x0: Any, incline: float, count: int = 30
+            ) -> tuple[np.ndarray, bool]:
+    """:func:`settle`, and whether every stride succeeded (False: ``x0`` came back)."""
     x = np.asarray(x0, dtype=float)[None]
     ground = st.slope_ground(np.array([incline]))
     for _ in range(count):
         res = strides(x, ground)
         if not res.ok[0]:
-            return np.asarray(x0, dtype=float)
+            return np.asarray(x0, dtype=float), False
         x = res.x
-    return x[0]
+    return x[0], True
 
 
 # --- Monte Carlo --------------------------------------------------------------------------
@@ -231,15 +237,17 @@ StepFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], StrideBatch]
 
 def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
                         step_cap: int, seed: int, reset: Callable | None = None,
-                        time_budget: float | None = None, progress: bool = False,
-                        confidence: float = 0.95) -> MonteCarlo:
+                        time_budget: float | None = None, stride_budget: int | None = None,
+                        progress: bool = False, confidence: float = 0.95) -> MonteCarlo:
     """The Monte Carlo loop, for any stride function ``step(x, feet, rng)``.
 
     ``batch`` walks go at once; a walk ends at its first failed stride or after
     ``step_cap`` strides (outcome ``cap``), and its slot starts a fresh walk from ``x0``
     (``reset(slots, rng)`` draws fresh terrain) until ``walks`` walks have started. With
-    ``time_budget`` (s) the loop stops when it is spent; walks under way then count with
-    the strides they took (``budget_hit``). All randomness comes from
+    ``time_budget`` (s) the loop stops when it is spent, with ``stride_budget`` when that
+    many strides have been taken (reproducible, unlike a time budget); walks under way
+    then count with the strides they took (``budget_hit``; the Poisson rate needs only
+    the failures and the strides walked). All randomness comes from
     ``numpy.random.default_rng(seed)``.
     """
     from tqdm import tqdm
@@ -262,7 +270,9 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
     with tqdm(total=walks, desc="mfpt montecarlo", unit="walk", file=sys.stderr,
               disable=not progress) as bar:
         while active.any():
-            if time_budget is not None and time.perf_counter() - t0 > time_budget:
+            spent = steps + int(n_steps[active].sum())
+            if ((time_budget is not None and time.perf_counter() - t0 > time_budget)
+                    or (stride_budget is not None and spent >= stride_budget)):
                 budget_hit = True
                 steps += int(n_steps[active].sum())
                 tot_dist += float(dist[active].sum())
@@ -306,7 +316,8 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
 
 def monte_carlo(strides: Strides, x0: Any, model: st.Model, *, walks: int = 1024,
                 step_cap: int = 10_000, batch: int = 512, seed: int | None = None,
-                time_budget: float | None = None, progress: bool = False) -> MonteCarlo:
+                time_budget: float | None = None, stride_budget: int | None = None,
+                progress: bool = False) -> MonteCarlo:
     """Monte Carlo MFPT of a controller from post-impact state ``x0`` on ``model``
     (fresh terrain per walk, seeded by ``seed``, default the model's own; ``batch`` walks
     at a time)."""
@@ -317,7 +328,8 @@ def monte_carlo(strides: Strides, x0: Any, model: st.Model, *, walks: int = 1024
 
     return walks_until_failure(step, x0, walks=walks, batch=batch, step_cap=step_cap,
                                seed=model.seed if seed is None else seed, reset=grounds.reset,
-                               time_budget=time_budget, progress=progress)
+                               time_budget=time_budget, stride_budget=stride_budget,
+                               progress=progress)
 
 
 # --- meshed Markov chain ------------------------------------------------------------------
@@ -600,47 +612,21 @@ def start_incline(model: st.Model) -> float:
 def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh",
              bins: int = 20, spacing: float = 1.0, max_cells: int = 20_000,
              walks: int = 4096, step_cap: int = 10_000, time_budget: float | None = None,
-             seed: int | None = None, progress: bool = False) -> dict:
+             stride_budget: int | None = None, batch: int = 512, seed: int | None = None,
+             progress: bool = False) -> dict:
     """One controller's MFPT on ``model`` by ``method`` (``mesh`` or ``montecarlo``),
-    from its state settled on the model's mean incline; a JSON-able dict."""
-    x = settle(strides, x0, start_incline(model))
+    from its state settled on the model's mean incline (``settled``: False when a stride
+    of the settling failed and the walks start from ``x0`` itself); a JSON-able dict."""
+    x, ok = settled(strides, x0, start_incline(model))
     t0 = time.perf_counter()
     if method == "mesh":
         out = mesh(strides, x, model, bins=bins, spacing=spacing, max_cells=max_cells,
                    progress=progress).to_json()
     elif method == "montecarlo":
-        out = monte_carlo(strides, x, model, walks=walks, step_cap=step_cap, seed=seed,
-                          time_budget=time_budget, progress=progress).to_json()
+        out = monte_carlo(strides, x, model, walks=walks, step_cap=step_cap, batch=batch,
+                          seed=seed, time_budget=time_budget, stride_budget=stride_budget,
+                          progress=progress).to_json()
     else:
         raise ValueError(f"unknown MFPT method {method!r} (use 'mesh' or 'montecarlo')")
-    return {**out, "start_state": [float(v) for v in x],
+    return {**out, "start_state": [float(v) for v in x], "settled": ok,
             "total_s": time.perf_counter() - t0}
-
-
-def mfpt_table(walker: base.Walker, controllers: dict[str, tuple[simulate.Policy, Any, Any]],
-               model: st.Model, *, method: str = "mesh", dt: float = simulate.SimOptions().dt,
-               progress: bool = False, **kwargs: Any) -> dict:
-    """MFPT of every named controller ``{name: (policy, params, x0)}`` on one stated
-    stochastic terrain: ``{"terrain": model JSON, "method", "rows": {name: estimate}}``
-    (keyword arguments go to :func:`estimate`)."""
-    rows = {}
-    for name, (policy, params, x0) in controllers.items():
-        strides = Strides(walker, policy, params, dt=dt)
-        rows[name] = estimate(strides, x0, model, method=method, progress=progress, **kwargs)
-    return {"terrain": model.to_json(), "method": method, "rows": rows}
-
-
-def sigma_sweep(walker: base.Walker, controllers: dict[str, tuple[simulate.Policy, Any, Any]],
-                mean: float, sigmas: list[float], *, method: str = "mesh",
-                dt: float = simulate.SimOptions().dt, seed: int = 0,
-                progress: bool = False, **kwargs: Any) -> dict:
-    """MFPT against the std of i.i.d. slopes around ``mean`` for every controller
-    (the data of :func:`manifold_control.viz.mfpt.mfpt_vs_sigma`):
-    ``{"mean", "sigmas", "method", "rows": {name: [estimate per sigma]}}``."""
-    rows: dict[str, list] = {}
-    for name, (policy, params, x0) in controllers.items():
-        strides = Strides(walker, policy, params, dt=dt)
-        rows[name] = [estimate(strides, x0, st.IidSlopes(mean, float(s), seed=seed),
-                               method=method, progress=progress, **kwargs) for s in sigmas]
-    return {"mean": mean, "sigmas": [float(s) for s in sigmas], "method": method,
-            "rows": rows}

@@ -10,6 +10,10 @@
    (0 -> -0.15 -> 0 rad in tiles 0.01 rad apart); beyond the paper, the composite, every
    ring and the passive walker walk 50 seeded random terrains of that kind, and the 50
    descents (0 -> -0.15) of the same seeds.
+5. Beyond the paper: the MFPT (strides before the first fall, Monte Carlo) of the
+   passive walker (the initial ring), every ring and the composite on i.i.d. slopes
+   N(-0.05, 0.01^2) and on the trials' kind of terrain made stationary (``walk`` over
+   [extreme, 0]), and against the slopes' std.
 
 Every number is a :class:`CompassConfig` default; the choices the paper leaves open and
 their measured effects are in the documentation (``docs/compass.md``).
@@ -23,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from manifold_control import simulate
+from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import engine
@@ -75,6 +80,8 @@ class CompassConfig:
     margin_window: float | None = 0.1
     margin_refine_points: int = 3  #: inclines per bisection round (2 rounds per end)
     trials: TrialConfig = TrialConfig()
+    mfpt: engine.MfptConfig = engine.MfptConfig()
+    mfpt_std: float = 0.01  #: std of the MFPT table's i.i.d. slopes around start_incline
 
     @staticmethod
     def quick() -> CompassConfig:
@@ -86,7 +93,9 @@ class CompassConfig:
             search=random_search.RandomSearchConfig(horizon_steps=4, adoptions=2,
                                                     max_draws=12),
             margin_span=(-0.12, 0.0), margin_step=0.02, margin_refine_points=7,
-            trials=TrialConfig(terrains=3, extreme=-0.06))
+            trials=TrialConfig(terrains=3, extreme=-0.06),
+            mfpt=engine.MfptConfig(stride_budget=96, step_cap=50, walks_at_once=16,
+                                   sigmas=(0.01,), sigma_stride_budget=48))
 
 
 class CompassExperiment(engine.Experiment):
@@ -177,6 +186,15 @@ class CompassExperiment(engine.Experiment):
         t = self.config.trials
         return {"n": t.terrains, "first_seed": t.first_seed, "extreme": t.extreme,
                 "step": t.step}
+
+    def mfpt_terrains(self):
+        cfg, t = self.config, self.config.trials
+        return {"iid": st.IidSlopes(cfg.start_incline, cfg.mfpt_std, seed=cfg.mfpt.seed),
+                "walk": st.InclineWalk(t.extreme, 0.0, t.step, (t.min_length, t.max_length),
+                                       seed=cfg.mfpt.seed)}
+
+    def mfpt_sigma_mean(self):
+        return self.config.start_incline
 
     def figure_texts(self, res, walk):
         ext = self.config.trials.extreme

@@ -13,6 +13,10 @@ The protocol (Erez & Smart 2007, Sec. III-IV) is the same for every walker:
    normalized Gaussian weights (eq. 3).
 5. **Rough terrain**: the composite walks blind over a showcase terrain (Figs. 2-3) and,
    with the initial controller and every ring, over seeded random terrains.
+6. **MFPT** (beyond the paper, where a spec states stochastic terrains): the mean first
+   passage time of the initial controller, every ring and the composite by Monte Carlo
+   on each stated terrain, and against the std of i.i.d. slopes
+   (:mod:`manifold_control.analysis.mfpt`).
 
 A spec is a subclass of :class:`Experiment` that fills in the walker, the initial
 controller, the learner, the branches, the composite rule, the terrains, the figures'
@@ -24,6 +28,7 @@ and read back on the next run, so an interrupted run resumes where it stopped.
 from __future__ import annotations
 
 import itertools
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -32,7 +37,9 @@ from typing import Any, ClassVar
 import numpy as np
 
 from manifold_control import machine, profiling, walkers
+from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
+from manifold_control.analysis import mfpt as mfpt_mod
 from manifold_control.control import files, manifold
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import config as config_mod
@@ -79,6 +86,25 @@ class Job:
     floquet: bool = True
 
 
+@dataclass(frozen=True)
+class MfptConfig:
+    """The MFPT phase: Monte Carlo walks until the first failure on fresh stochastic
+    terrain, ``walks_at_once`` at a time, stopped after ``stride_budget`` strides per
+    controller and terrain (reproducible, unlike a time budget; walks under way count with
+    the strides they took). ``stride_budget = 0`` leaves the phase out.
+
+    Few walks at once keep each walk long against the start's transient (a walk cut off
+    after a few strides from the cycle would over-weight the cycle's low failure rate).
+    """
+
+    stride_budget: int = 2000
+    step_cap: int = 1000  #: strides after which a walk stops (outcome ``cap``)
+    walks_at_once: int = 32
+    seed: int = 0  #: of the terrain draws (the same for every controller)
+    sigmas: tuple[float, ...] = (0.005, 0.01, 0.02)  #: the figure's i.i.d. stds (rad)
+    sigma_stride_budget: int = 1000  #: per controller and sigma
+
+
 @dataclass
 class Result:
     """Everything a run found; :meth:`Experiment.summary` turns it into ``summary.json``."""
@@ -92,6 +118,7 @@ class Result:
     composite: files.ControllerFile
     composite_measure: dict
     trials: dict
+    mfpt: dict | None = None
     figures: list[str] = field(default_factory=list)
 
 
@@ -164,6 +191,14 @@ class Experiment(rundir.RunDir):
     def terrains_info(self) -> dict:
         raise NotImplementedError
 
+    def mfpt_terrains(self) -> dict[str, st.Model]:
+        """``{label: stochastic terrain}`` of the MFPT tables (none: no MFPT phase)."""
+        return {}
+
+    def mfpt_sigma_mean(self) -> float | None:
+        """Mean incline of the MFPT-against-sigma figure's i.i.d. slopes (None: no figure)."""
+        return None
+
     def figure_texts(self, res: Result, walk: walking.WalkResult) -> dict:
         """Titles and labels: ``showcase``, ``margins`` (kwargs of ``margins_plot``),
         ``margin_entries``, ``projected`` (rings, labels), ``kinds`` ({kind: label}),
@@ -205,13 +240,16 @@ class Experiment(rundir.RunDir):
                                                               chosen))
         with self.timed("rough_terrain"):
             trials, walk = self._trials(rings + extra, comp_ctrl)
+        with self.timed("mfpt"):
+            mfpt_data = self._mfpt(rings + extra, comp_ctrl, chosen)
         res = Result(rings, extra, measured, stopped, chosen, candidates, comp, comp_measure,
-                     trials)
+                     trials, mfpt_data)
         with self.timed("figures"):
             res.figures = self._figures(res, comp_ctrl, walk)
         summary = {"experiment": self.walker_name, "config": config_mod.to_dict(self.config),
                    **self.summary(res),
                    "rough_terrain": trials["showcase"], "rough_terrain_stats": trials["stats"],
+                   **({"mfpt": mfpt_data} if mfpt_data else {}),
                    "figures": res.figures, "platform": machine.describe(),
                    "wall_s": self.wall_s(time.perf_counter() - t_start)}
         terrain_mod.write_json_atomic(self.path("summary.json"), summary)
@@ -338,6 +376,86 @@ class Experiment(rundir.RunDir):
         terrain_mod.write_json_atomic(path, data)
         return data, walk
 
+    def _mfpt(self, singles: list[Named], comp: Controller, chosen: list[str]
+              ) -> dict | None:
+        """``summary.json``'s ``mfpt``: the MFPT by Monte Carlo of the initial controller,
+        every ring and the composite on every terrain of :meth:`mfpt_terrains`; per
+        terrain the best single ring (highest MFPT, ties to the higher lower bound) and
+        where the composite ranks; and against sigma (the figure) for the initial
+        controller, the initial ring, the first terrain's best single ring and the
+        composite. Each walk starts from the controller's cycle on the terrain's mean
+        incline, found from the start state of the ring (for the composite: of its chosen
+        ring trained nearest that incline). Each estimate is cached in
+        ``measurements/mfpt/``."""
+        cfg = getattr(self.config, "mfpt", None)
+        models = self.mfpt_terrains()
+        if cfg is None or cfg.stride_budget <= 0 or not models:
+            return None
+        base, alias = self.baseline(), self.baseline_alias(singles)
+        everyone = {c.name: c for c in [base] + [Controller.of_ring(*nr) for nr in singles]
+                    + [comp]}
+        if alias:  # the baseline's walks are the alias ring's
+            del everyone[base.name]
+
+        parts = [ring for name, ring in singles if name in chosen]
+
+        def estimate(job: tuple) -> dict:
+            label, model, name, budget = job
+            c = everyone[name]
+            incline = mfpt_mod.start_incline(model)
+            x0 = c.x0 if name != comp.name else min(
+                parts, key=lambda ring: abs(ring.incline - incline)).start_state
+            strides = mfpt_mod.Strides(self.walker, c.policy, c.params, dt=self.config.dt,
+                                       chunk=cfg.walks_at_once, threads=1)
+            return self.cached_json(os.path.join("measurements", "mfpt", f"{label}_{name}.json"),
+                                    lambda: mfpt_mod.estimate(
+                                        strides, x0, model, method="montecarlo",
+                                        walks=10**9, step_cap=cfg.step_cap,
+                                        stride_budget=budget, batch=cfg.walks_at_once,
+                                        seed=cfg.seed))
+
+        def run(jobs: list[tuple], desc: str) -> dict:
+            with self.bar(len(jobs), desc) as bar:
+                return dict(zip([(j[0], j[2]) for j in jobs], self.map(estimate, jobs, bar),
+                                strict=True))
+
+        done = run([(label, m, name, cfg.stride_budget) for label, m in models.items()
+                    for name in everyone], "MFPT")
+
+        def rank_key(label: str, name: str) -> tuple[float, float]:
+            r = done[label, name]  # no fall seen: MFPT infinite (None in JSON)
+            return (math.inf if r["mfpt"] is None else r["mfpt"], r["ci_low"] or 0.0)
+
+        tables = {}
+        for label, model in models.items():
+            best = max((name for name, _ in singles), key=lambda n: rank_key(label, n))
+            others = [n for n in everyone if n != comp.name]
+            row = done[label, comp.name]
+            tables[label] = {
+                "terrain": model.to_json(), "method": "montecarlo",
+                "rows": {name: done[label, name] for name in everyone},
+                "best_single": best,
+                "composite_rank": 1 + sum(rank_key(label, n) > rank_key(label, comp.name)
+                                          for n in others),
+                "composite_above_every_interval": all(
+                    (row["ci_low"] or 0.0) > (math.inf if done[label, n]["ci_high"] is None
+                                             else done[label, n]["ci_high"]) for n in others)}
+        out = {"config": config_mod.to_dict(cfg), "controllers": list(everyone),
+               "aliases": {base.name: alias} if alias else {},
+               "best_single_rule": "highest MFPT on the terrain, ties to the higher lower "
+                                   "bound", "terrains": tables}
+        mean = self.mfpt_sigma_mean()
+        if mean is not None and cfg.sigmas:
+            first = tables[next(iter(models))]["best_single"]
+            names = list(dict.fromkeys([alias or base.name, singles[0][0], first, comp.name]))
+            sig = {f"iid_sigma_{s:g}": st.IidSlopes(mean, s, seed=cfg.seed) for s in cfg.sigmas}
+            done |= run([(label, m, name, cfg.sigma_stride_budget) for label, m in sig.items()
+                         for name in names], "MFPT against sigma")
+            out["sigma"] = {"mean": mean, "sigmas": list(cfg.sigmas), "method": "montecarlo",
+                            "rows": {name: [done[label, name] for label in sig]
+                                     for name in names}}
+        return out
+
     def _figures(self, res: Result, comp: Controller, walk: walking.WalkResult | None
                  ) -> list[str]:
         from manifold_control.viz import animate, figures
@@ -364,6 +482,13 @@ class Experiment(rundir.RunDir):
                                           for label, stats in kinds.items()},
                                   self.path("rough_success.png"), title=text["success"]),
         ]
+        if res.mfpt and "sigma" in res.mfpt:
+            from manifold_control.viz import mfpt as mfpt_fig
+
+            out.append(mfpt_fig.mfpt_vs_sigma(
+                res.mfpt["sigma"], self.path("mfpt_sigma.png"),
+                title=f"{self.walker_name}: MFPT on i.i.d. slopes around "
+                      f"{res.mfpt['sigma']['mean']} rad (Monte Carlo, 95% intervals)"))
         return [os.path.basename(p) for p in out]
 
 

@@ -11,7 +11,8 @@ from manifold_control.viz.figures import save_png
 
 
 def mfpt_vs_sigma(sweep: dict, path: str, *, title: str = "") -> str:
-    """Plot :func:`manifold_control.analysis.mfpt.sigma_sweep`'s result: one line per
+    """Plot an MFPT-against-sigma table (``summary.json``'s ``mfpt.sigma``: ``mean``,
+    ``sigmas``, ``method``, ``rows`` of estimates per controller): one line per
     controller, MFPT (strides, log scale) against sigma, Monte Carlo intervals as error
     bars where present. Unresolved points (infinite MFPT) are left out."""
     sigmas = np.asarray(sweep["sigmas"], dtype=float)
