@@ -174,7 +174,7 @@ def test_strides_on_threads_equal_one_thread(passive):
     strides, x0 = passive
     rng = np.random.default_rng(0)
     x = x0 + 1e-2 * rng.standard_normal((strides.chunk + 30, x0.size))
-    ground = st.slope_ground(-0.05 + 0.02 * rng.standard_normal(x.shape[0]))
+    ground = st.slope_ground(rng.uniform(-0.3, 0.1, x.shape[0]))  # some strides fail
     many = dataclasses.replace(strides, threads=2)(x, ground)
     one = dataclasses.replace(strides, threads=1)(x, ground)
     assert many.ok.any() and not many.ok.all()  # both kinds of row are compared

@@ -290,6 +290,9 @@ def valid_pieces(out) -> dict[str, bytes]:
         "measurements/ring_start.json": {"name": "ring_start", "incline": -0.05,
                                          "margins": {"lower": -0.1, "upper": 0.0}},
         "measurements/partners/iter_01.json": {"success_rate": 1.0, "outcomes": {}, "n": 1},
+        "measurements/mfpt/iid_ring_start.json": {
+            "mfpt": 9.1, "ci_low": 8.0, "ci_high": 10.5, "falls": 221, "steps": 2016,
+            "walks": 253, "outcomes": {"fall": 221, "budget": 32}, "settled": True},
         "trials.json": {"showcase": {"outcome": "success"}, "stats": {}},
         "rings/down_stopped.json": {"stopped": None},
     }

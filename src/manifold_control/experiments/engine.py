@@ -485,8 +485,9 @@ class Experiment(rundir.RunDir):
         if res.mfpt and "sigma" in res.mfpt:
             from manifold_control.viz import mfpt as mfpt_fig
 
+            labels = {ring: f"{base} (= {ring})" for base, ring in res.mfpt["aliases"].items()}
             out.append(mfpt_fig.mfpt_vs_sigma(
-                res.mfpt["sigma"], self.path("mfpt_sigma.png"),
+                res.mfpt["sigma"], self.path("mfpt_sigma.png"), labels=labels,
                 title=f"{self.walker_name}: MFPT on i.i.d. slopes around "
                       f"{res.mfpt['sigma']['mean']} rad (Monte Carlo, 95% intervals)"))
         return [os.path.basename(p) for p in out]

@@ -65,6 +65,8 @@ JSON_PIECES: dict[str, dict[str, tuple[str, ...]]] = {
     "trials.json": {"showcase": ("outcome",), "stats": ()},
     "rings/*_stopped.json": {"stopped": ()},
     "measurements/partners/*.json": {"success_rate": (), "outcomes": (), "n": ()},
+    "measurements/mfpt/*.json": {"mfpt": (), "ci_low": (), "ci_high": (), "falls": (),
+                                 "steps": (), "walks": (), "outcomes": (), "settled": ()},
     "measurements/*.json": {"name": (), "incline": (), "margins": ("lower", "upper")},
 }
 

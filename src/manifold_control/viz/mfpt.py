@@ -10,11 +10,14 @@ import numpy as np
 from manifold_control.viz.figures import save_png
 
 
-def mfpt_vs_sigma(sweep: dict, path: str, *, title: str = "") -> str:
+def mfpt_vs_sigma(sweep: dict, path: str, *, title: str = "",
+                  labels: dict[str, str] | None = None) -> str:
     """Plot an MFPT-against-sigma table (``summary.json``'s ``mfpt.sigma``: ``mean``,
     ``sigmas``, ``method``, ``rows`` of estimates per controller): one line per
     controller, MFPT (strides, log scale) against sigma, Monte Carlo intervals as error
-    bars where present. Unresolved points (infinite MFPT) are left out."""
+    bars where present, named by ``labels`` (default: the controllers' names). Unresolved
+    points (infinite MFPT) are left out."""
+    labels = labels or {}
     sigmas = np.asarray(sweep["sigmas"], dtype=float)
     fig, ax = plt.subplots(figsize=(6, 4))
     for name, rows in sweep["rows"].items():
@@ -23,9 +26,9 @@ def mfpt_vs_sigma(sweep: dict, path: str, *, title: str = "") -> str:
         hi = np.array([r.get("ci_high") or np.nan for r in rows], float)
         if np.isfinite(lo).any():
             ax.errorbar(sigmas, y, yerr=[y - lo, hi - y], marker="o", ms=4, capsize=3,
-                        label=name)
+                        label=labels.get(name, name))
         else:
-            ax.plot(sigmas, y, "o-", ms=4, label=name)
+            ax.plot(sigmas, y, "o-", ms=4, label=labels.get(name, name))
     ax.set_yscale("log")
     ax.set(xlabel="σ of the incline per step (rad)", ylabel="MFPT (strides)",
            title=title or f"MFPT on i.i.d. slopes around {sweep['mean']} rad "
