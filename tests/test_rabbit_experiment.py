@@ -169,7 +169,26 @@ def test_an_unknown_effort_form_is_refused_before_anything_is_written(tmp_path):
 
 def test_quick_run_reproduces_the_reference_summary(quick_run):
     """The engine's RABBIT spec gives the summary of the original pipeline."""
-    from summaries import differences, reference
+    from summaries import differences, reference, without_added
 
     _, summary = quick_run
-    assert differences(summary, reference("rabbit")) == []
+    assert differences(without_added(summary), reference("rabbit")) == []
+
+
+def test_the_mfpt_terrains_are_the_trials_kind():
+    """RABBIT's MFPT phase (off in the quick run): i.i.d. slopes around its start incline
+    and the stationary walk over the trials' range, in their steps and tile lengths."""
+    cfg = rabbit.RabbitConfig()
+    spec = rabbit.RabbitExperiment.__new__(rabbit.RabbitExperiment)
+    spec.config = cfg
+    models = spec.mfpt_terrains()
+    assert set(models) == {"iid", "walk"}
+    iid, walk = models["iid"], models["walk"]
+    assert (iid.mean, iid.std) == (cfg.start_incline, cfg.mfpt_std)
+    t = cfg.trials
+    assert (walk.lo, walk.hi, walk.step, walk.length_range) == (
+        t.low, t.high, t.step, (t.min_length, t.max_length))
+    for m in models.values():
+        m.validate()
+    assert spec.mfpt_sigma_mean() == cfg.start_incline
+    assert cfg.mfpt.rings == "chosen" and rabbit.RabbitConfig.quick().mfpt.stride_budget == 0

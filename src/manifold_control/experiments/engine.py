@@ -42,6 +42,7 @@ from manifold_control import terrain as terrain_mod
 from manifold_control.analysis import mfpt as mfpt_mod
 from manifold_control.control import files, manifold
 from manifold_control.control import ring as ring_mod
+from manifold_control.errors import InputError
 from manifold_control.experiments import config as config_mod
 from manifold_control.experiments import rundir, walking
 from manifold_control.learning import shaping
@@ -103,6 +104,12 @@ class MfptConfig:
     seed: int = 0  #: of the terrain draws (the same for every controller)
     sigmas: tuple[float, ...] = (0.005, 0.01, 0.02)  #: the figure's i.i.d. stds (rad)
     sigma_stride_budget: int = 1000  #: per controller and sigma
+    #: the rings measured besides the initial one: ``all``, or the composite's ``chosen``
+    rings: str = "all"
+
+    def __post_init__(self) -> None:
+        if self.rings not in ("all", "chosen"):
+            raise InputError(f"mfpt.rings must be 'all' or 'chosen', got {self.rings!r}")
 
 
 @dataclass
@@ -383,7 +390,8 @@ class Experiment(rundir.RunDir):
         terrain the best single ring (highest MFPT, ties to the higher lower bound) and
         where the composite ranks; and against sigma (the figure) for the initial
         controller, the initial ring, the first terrain's best single ring and the
-        composite. Each walk starts from the controller's cycle on the terrain's mean
+        composite (``mfpt.rings = "chosen"``: only the initial ring and the composite's
+        rings). Each walk starts from the controller's cycle on the terrain's mean
         incline, found from the start state of the ring (for the composite: of its chosen
         ring trained nearest that incline). Each estimate is cached in
         ``measurements/mfpt/``."""
@@ -392,6 +400,8 @@ class Experiment(rundir.RunDir):
         if cfg is None or cfg.stride_budget <= 0 or not models:
             return None
         base, alias = self.baseline(), self.baseline_alias(singles)
+        if cfg.rings == "chosen":
+            singles = [nr for k, nr in enumerate(singles) if k == 0 or nr[0] in chosen]
         everyone = {c.name: c for c in [base] + [Controller.of_ring(*nr) for nr in singles]
                     + [comp]}
         if alias:  # the baseline's walks are the alias ring's

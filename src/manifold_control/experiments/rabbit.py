@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
 from manifold_control.control import hzd
 from manifold_control.control import ring as ring_mod
@@ -89,6 +90,12 @@ class RabbitConfig:
     #: the anchor's partner is sought among the last this many iterations (None: all)
     partner_candidates: int | None = 8
     trials: RabbitTrialConfig = RabbitTrialConfig()
+    #: the MFPT phase (beyond the paper): HZD, the initial ring, the composite's rings
+    #: and the composite (a RABBIT ring stride costs ~20x an HZD one: not every ring)
+    mfpt: engine.MfptConfig = engine.MfptConfig(
+        stride_budget=500, sigmas=(0.01, 0.025, 0.05), sigma_stride_budget=250,
+        walks_at_once=16, rings="chosen")
+    mfpt_std: float = 0.025  #: std of the MFPT table's i.i.d. slopes around start_incline
 
     @staticmethod
     def quick() -> RabbitConfig:
@@ -105,7 +112,9 @@ class RabbitConfig:
             # with an anchor (tests): as many PEs as the rings, to reuse their programs
             anchor_pe=40, partner_candidates=2,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,
-                                     max_length=0.5, validation=1))
+                                     max_length=0.5, validation=1),
+            # the MFPT phase is the compass run's code; its compilations would add minutes
+            mfpt=engine.MfptConfig(stride_budget=0, rings="chosen"))
 
 
 ANCHOR = "anchor"
@@ -222,6 +231,15 @@ class RabbitExperiment(engine.Experiment):
         t = self.config.trials
         return {"n": t.terrains, "first_seed": t.first_seed, "low": t.low, "high": t.high,
                 "step": t.step}
+
+    def mfpt_terrains(self):
+        cfg, t = self.config, self.config.trials
+        return {"iid": st.IidSlopes(cfg.start_incline, cfg.mfpt_std, seed=cfg.mfpt.seed),
+                "walk": st.InclineWalk(t.low, t.high, t.step, (t.min_length, t.max_length),
+                                       seed=cfg.mfpt.seed)}
+
+    def mfpt_sigma_mean(self):
+        return self.config.start_incline
 
     def figure_texts(self, res, walk):
         t = self.config.trials
