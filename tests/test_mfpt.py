@@ -195,6 +195,20 @@ def test_passive_compass_mesh_inside_the_monte_carlo_interval(passive):
     assert 1 < msh.mfpt < msh.mfpt_start
 
 
+def test_convergence_table_refines_spacing_and_bins(passive):
+    strides, x0 = passive
+    rows = mfpt.convergence(strides, x0, st.IidSlopes(-0.05, 0.03), bins=4, spacing=3.0)
+    assert [r["refinement"] for r in rows] == ["base", "spacing/2", "bins*2", "both"]
+    assert [(r["spacing"], r["bins"]) for r in rows] == [(3.0, 4), (1.5, 4), (3.0, 8),
+                                                         (1.5, 8)]
+    base = rows[0]
+    assert base["change"] == 0 and base["change_start"] == 0
+    for r in rows:
+        assert r["cells"] >= 1 and not r["capped"] and 1 < r["mfpt_start"] < 50
+        assert r["change_start"] == pytest.approx(r["mfpt_start"] / base["mfpt_start"] - 1)
+    assert rows[1]["cells"] > base["cells"]  # a finer spacing adds cells
+
+
 def test_passive_compass_on_the_walk_terrain_runs(passive):
     strides, x0 = passive
     model = st.InclineWalk(-0.07, -0.03, 0.01, seed=1)

@@ -582,7 +582,8 @@ def convergence(strides: Strides, x0: Any, model: st.Model, *, bins: int = 20,
                 spacing: float = 1.0, max_cells: int = 20_000,
                 progress: bool = False) -> list[dict]:
     """The mesh MFPT at (spacing, bins), each halved/doubled and both: one row each
-    (the scale of the base mesh is kept), with the change relative to the base."""
+    (the scale of the base mesh is kept), with the changes of the system MFPT
+    (``change``) and of the MFPT from the start (``change_start``) relative to the base."""
     base_mesh = mesh(strides, x0, model, bins=bins, spacing=spacing, max_cells=max_cells,
                      progress=progress)
     rows = [("base", base_mesh)]
@@ -590,15 +591,17 @@ def convergence(strides: Strides, x0: Any, model: st.Model, *, bins: int = 20,
                          ("both", spacing / 2, 2 * bins)):
         rows.append((name, mesh(strides, x0, model, bins=b, spacing=sp_,
                                 scale=base_mesh.scale, max_cells=max_cells, progress=progress)))
-    out = []
-    for name, msh in rows:
-        change = (msh.mfpt - base_mesh.mfpt) / base_mesh.mfpt if math.isfinite(
-            base_mesh.mfpt) and base_mesh.mfpt > 0 else math.nan
-        out.append(_finite_json({"refinement": name, "spacing": msh.spacing, "bins": msh.bins,
-                                 "cells": msh.cells, "mfpt": msh.mfpt, "lambda2": msh.lambda2,
-                                 "change": change, "wall_s": msh.wall_s,
-                                 "capped": msh.capped}))
-    return out
+
+    def change(new: float, old: float) -> float:
+        return (new - old) / old if math.isfinite(old) and old > 0 else math.nan
+
+    return [_finite_json({"refinement": name, "spacing": msh.spacing, "bins": msh.bins,
+                          "cells": msh.cells, "mfpt": msh.mfpt, "lambda2": msh.lambda2,
+                          "mfpt_start": msh.mfpt_start,
+                          "change": change(msh.mfpt, base_mesh.mfpt),
+                          "change_start": change(msh.mfpt_start, base_mesh.mfpt_start),
+                          "wall_s": msh.wall_s, "capped": msh.capped})
+            for name, msh in rows]
 
 
 # --- tables for the experiments -------------------------------------------------------------
