@@ -4,12 +4,16 @@ serial loop (one compiled single-trajectory rollout per stride) over the same st
 Run from the repository root (see benchmarks/README.md)::
 
     PYTHONPATH=src python benchmarks/bench_mfpt.py [--controller passive|FILE]
-        [--std 0.01] [--bins 20] [--spacing 1.0] [--serial 300] [--json out.json]
+        [--std 0.01] [--bins 20] [--spacing 1.0] [--dt 0.002] [--max-cells N]
+        [--serial 300] [--json out.json]
 
 It meshes the controller's reachable post-impact set on i.i.d. slopes around its own
 incline (``--mean``, default the controller's), then replays ``--serial`` of the mesh's
 strides one at a time with :func:`manifold_control.simulate.rollout` (same options, same
-grounds) and reports both rates, their ratio and the mesh's size and wall time.
+grounds) and reports both rates, their ratio and the mesh's size and wall time. With
+``--max-cells`` the mesh stops growing there (``capped``): the rates of a controller
+whose whole mesh takes too long (a composite) can still be measured, and the time of its
+whole mesh extrapolated.
 Compilation is excluded from both rates (each program is compiled before the clock
 starts).
 """
@@ -40,6 +44,8 @@ def main() -> None:
     ap.add_argument("--std", type=float, default=0.01)
     ap.add_argument("--bins", type=int, default=20)
     ap.add_argument("--spacing", type=float, default=1.0)
+    ap.add_argument("--dt", type=float, default=simulate.SimOptions().dt)
+    ap.add_argument("--max-cells", type=int, default=20_000)
     ap.add_argument("--serial", type=int, default=300, help="strides of the serial loop")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -47,11 +53,12 @@ def main() -> None:
     walker, policy, params, x0 = walking.load_named_controller(args.controller)
     mean = walking.controller_incline(args.controller) if args.mean is None else args.mean
     model = st.IidSlopes(mean, args.std)
-    strides = mfpt.Strides(walker, policy, params)
+    strides = mfpt.Strides(walker, policy, params, dt=args.dt)
     t = time.perf_counter()
     x = mfpt.settle(strides, x0, mean)  # compiles the batched stride
     compile_s = time.perf_counter() - t
-    msh = mfpt.mesh(strides, x, model, bins=args.bins, spacing=args.spacing)
+    msh = mfpt.mesh(strides, x, model, bins=args.bins, spacing=args.spacing,
+                    max_cells=args.max_cells)
     batched = msh.strides / msh.sim_s
 
     # the serial loop: the same (mesh point, bin) strides, one rollout each
@@ -74,7 +81,8 @@ def main() -> None:
         jax.block_until_ready(one(i))
     serial = args.serial / (time.perf_counter() - t)
     out = {"controller": args.controller, "mean": mean, "std": args.std, "bins": args.bins,
-           "spacing": args.spacing, "cells": msh.cells, "rounds": msh.rounds,
+           "spacing": args.spacing, "dt": args.dt, "cells": msh.cells, "capped": msh.capped,
+           "rounds": msh.rounds, "threads": strides.threads,
            "mesh_strides": msh.strides, "mesh_wall_s": msh.wall_s, "mesh_sim_s": msh.sim_s,
            "batched_strides_per_s": batched, "serial_strides_per_s": serial,
            "speedup": batched / serial, "batch_chunk": strides.chunk,
@@ -82,9 +90,10 @@ def main() -> None:
            "cpus": os.cpu_count(), "machine": platform.machine(),
            "load_average": os.getloadavg()[0]}
     print(f"mesh of {args.controller} (iid slopes N({mean}, {args.std}^2), {args.bins} bins, "
-          f"spacing {args.spacing}): {msh.cells} cells, {msh.rounds} rounds, "
+          f"spacing {args.spacing}, dt {args.dt}): {msh.cells} cells"
+          f"{' (capped)' if msh.capped else ''}, {msh.rounds} rounds, "
           f"{msh.strides} strides in {msh.wall_s:.1f} s")
-    print(f"batched mesh rounds: {batched:9.1f} strides/s")
+    print(f"batched mesh rounds: {batched:9.1f} strides/s ({strides.threads} threads)")
     print(f"serial loop        : {serial:9.1f} strides/s ({args.serial} strides)")
     print(f"speed-up           : {batched / serial:9.1f}x"
           f"   (load average {out['load_average']:.1f} "
