@@ -50,3 +50,45 @@ def test_a_short_training_is_saved_and_scored_on_the_trial_terrains(algo, tmp_pa
     assert rc == 0 and json.loads(again) == s
     rc, _, err = _run([*argv[:5], "4", *argv[6:]], capsys)
     assert rc == 2 and "another configuration" in err and err.count("\n") == 1
+
+
+def test_a_stopped_ppo_training_resumes_exactly(tmp_path, monkeypatch):
+    """Checkpointed at every rollout, stopped after the first and rerun, PPO ends with the
+    very policy and learning curve of a training never stopped, and of one never
+    checkpointed at all."""
+    from manifold_control.experiments import baseline
+
+    config = baseline.BaselineConfig(model="compass", budget_seconds=5.0, seed=2, n_envs=4,
+                                     eval_terrains=1)
+
+    def train(name, rollouts, stop=False):
+        monkeypatch.setattr(baseline, "CHECKPOINT_ROLLOUTS", rollouts)
+        out = str(tmp_path / name)
+        if stop:
+            real = baseline._checkpoint
+
+            def checkpoint_then_stop(*args):
+                real(*args)
+                raise KeyboardInterrupt
+
+            monkeypatch.setattr(baseline, "_checkpoint", checkpoint_then_stop)
+            with pytest.raises(KeyboardInterrupt):
+                baseline.run(out, config, progress=False)
+            assert (tmp_path / name / baseline.CHECKPOINT).exists()
+            assert not (tmp_path / name / "summary.json").exists()
+            monkeypatch.setattr(baseline, "_checkpoint", real)
+        summary = baseline.run(out, config, progress=False)
+        with np.load(tmp_path / name / "policy.npz", allow_pickle=False) as z:
+            params = {k: z[k] for k in z.files if k.startswith("param/")}
+        return summary, params
+
+    once, p_once = train("once", 100)
+    kept, p_kept = train("kept", 1)
+    resumed, p_resumed = train("resumed", 1, stop=True)
+    for summary, params in ((kept, p_kept), (resumed, p_resumed)):
+        assert params.keys() == p_once.keys()
+        assert all(np.array_equal(params[k], p_once[k]) for k in params)
+        assert not (tmp_path / "kept" / baseline.CHECKPOINT).exists()  # removed at the end
+        for key in ("trials", "trials_stochastic", "simulated_seconds", "env_steps",
+                    "episodes"):
+            assert summary[key] == once[key], key

@@ -41,6 +41,10 @@ from manifold_control.experiments import registry
 
 SCHEMA = 1
 ALGOS = ("ppo", "sac")
+#: PPO training writes ``DIR/checkpoint.npz`` after every this many rollouts (16,384 steps
+#: each by default), from which a stopped run resumes exactly
+CHECKPOINT = "checkpoint.npz"
+CHECKPOINT_ROLLOUTS = 8
 
 
 @dataclass(frozen=True)
@@ -136,24 +140,90 @@ def _vec_env(config: BaselineConfig, curve: list):
     return EpisodesVecEnv()
 
 
-def _progress_bar(total: int, config: BaselineConfig, *, enabled: bool):
-    """A Stable-Baselines3 callback drawing a progress bar of environment steps (stderr)."""
+def _progress_bar(bar):
+    """A Stable-Baselines3 callback advancing the tqdm ``bar`` by the environment steps."""
     from stable_baselines3.common.callbacks import BaseCallback
-    from tqdm import tqdm
 
     class Bar(BaseCallback):
-        def _on_training_start(self) -> None:
-            self.bar = tqdm(total=total, desc=f"{config.algo} training", unit="step",
-                            unit_scale=True, file=sys.stderr, disable=not enabled)
-
         def _on_step(self) -> bool:
-            self.bar.update(max(0, min(self.training_env.num_envs, total - self.bar.n)))
+            bar.update(max(0, min(self.training_env.num_envs, bar.total - bar.n)))
             return True
 
-        def _on_training_end(self) -> None:
-            self.bar.close()
-
     return Bar()
+
+
+def _write_npz_atomic(path: str, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+    """``path``: a JSON metadata record and named arrays (never a pickle), atomically."""
+    folder = os.path.dirname(os.path.abspath(path))
+    tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, metadata=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+                 **arrays)
+    os.replace(tmp, path)
+
+
+def _checkpoint(path: str, learner, env, curve: list) -> None:
+    """Everything PPO's next rollout depends on, as arrays and JSON (``DIR/checkpoint.npz``):
+    the policy's and the optimizer's tensors, torch's and numpy's global random states,
+    every episode in flight (state, clock, terrain, random generator) and the counters,
+    so that a resumed training continues exactly as the uninterrupted one would."""
+    import torch
+
+    e = env.e
+    arrays = {f"param/{k}": v.detach().cpu().numpy()
+              for k, v in learner.policy.state_dict().items()}
+    opt = learner.policy.optimizer.state_dict()
+    for idx, slot in opt["state"].items():
+        for name, value in slot.items():
+            arrays[f"opt/{idx}/{name}"] = value.detach().cpu().numpy()
+    # Stable-Baselines3's rollout buffer shuffles its mini-batches with numpy's global
+    # generator, so its state is part of the training's
+    mt = np.random.get_state()  # noqa: NPY002
+    arrays |= {"torch_rng": torch.get_rng_state().numpy(), "numpy_rng_keys": mt[1],
+               "x": e.x, "foot": e.foot, "t": e.t, "t_last": e.t_last, "steps": e.steps,
+               "xs": e._xs, "ys": e._ys, "returns": env.returns,
+               "episode_starts": np.asarray(learner._last_episode_starts, dtype=bool)}
+    meta = {"schema": SCHEMA, "num_timesteps": int(learner.num_timesteps),
+            "n_updates": int(learner._n_updates), "episode_num": int(learner._episode_num),
+            "param_groups": opt["param_groups"], "opt_keys": sorted(opt["state"]),
+            "numpy_rng": [mt[0], int(mt[2]), int(mt[3]), float(mt[4])],
+            "sim_s": env.sim_s, "outcome": list(e.outcome),
+            "grounds": [g.to_json() for g in e.grounds],
+            "env_rngs": [r.bit_generator.state for r in env.rngs], "curve": curve}
+    _write_npz_atomic(path, meta, arrays)
+
+
+def _restore(path: str, learner, env, curve: list) -> None:
+    """Load :func:`_checkpoint`'s file into a freshly built learner and environment."""
+    import torch
+
+    with np.load(path, allow_pickle=False) as data:
+        meta = json.loads(bytes(data["metadata"]).decode())
+        arrays = {k: data[k] for k in data.files if k != "metadata"}
+    learner.policy.load_state_dict({k.removeprefix("param/"): torch.as_tensor(v)
+                                    for k, v in arrays.items() if k.startswith("param/")})
+    opt = {"param_groups": meta["param_groups"], "state": {}}
+    for idx in meta["opt_keys"]:
+        prefix = f"opt/{idx}/"
+        opt["state"][int(idx)] = {k.removeprefix(prefix): torch.as_tensor(v)
+                                  for k, v in arrays.items() if k.startswith(prefix)}
+    learner.policy.optimizer.load_state_dict(opt)
+    torch.set_rng_state(torch.as_tensor(arrays["torch_rng"]))
+    name, pos, has_gauss, cached = meta["numpy_rng"]
+    np.random.set_state((name, arrays["numpy_rng_keys"], pos, has_gauss, cached))  # noqa: NPY002
+    e = env.e
+    e.grounds = [terrain_mod.from_json(g) for g in meta["grounds"]]
+    e.x, e.foot, e.t, e.t_last = arrays["x"], arrays["foot"], arrays["t"], arrays["t_last"]
+    e.steps, e.outcome = arrays["steps"], list(meta["outcome"])
+    e._xs, e._ys, e._device_ground = arrays["xs"], arrays["ys"], None
+    for r, state in zip(env.rngs, meta["env_rngs"], strict=True):
+        r.bit_generator.state = state
+    env.returns, env.sim_s = arrays["returns"], float(meta["sim_s"])
+    learner.num_timesteps, learner._n_updates = meta["num_timesteps"], meta["n_updates"]
+    learner._episode_num = meta["episode_num"]
+    learner._last_obs = env._obs()
+    learner._last_episode_starts = arrays["episode_starts"]
+    curve[:] = [tuple(c) for c in meta["curve"]]
 
 
 def _save_policy(path: str, learner, config: BaselineConfig, limit: float) -> None:
@@ -162,12 +232,7 @@ def _save_policy(path: str, learner, config: BaselineConfig, limit: float) -> No
     meta = {"schema": SCHEMA, "algo": config.algo, "model": config.model,
             "action_scale": limit, "control_period": config.control_period,
             "parameters": {k: list(v.shape) for k, v in state.items()}}
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, metadata=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
-                 **{f"param/{k}": v for k, v in state.items()})
-    os.replace(tmp, path)
+    _write_npz_atomic(path, meta, {f"param/{k}": v for k, v in state.items()})
 
 
 def load_policy(path: str):
@@ -293,8 +358,24 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
     else:
         learner = sb3.SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0,
                           learning_starts=min(1000, total // 2))
-    learner.learn(total_timesteps=total, progress_bar=False,
-                  callback=_progress_bar(total, config, enabled=progress))
+    ckpt = os.path.join(out, CHECKPOINT)
+    segment = total
+    if config.algo == "ppo":  # PPO is checkpointed at rollout boundaries (SAC is not)
+        segment = CHECKPOINT_ROLLOUTS * n_steps * config.n_envs
+        if os.path.exists(ckpt):
+            _restore(ckpt, learner, env, curve)
+    from tqdm import tqdm
+
+    with tqdm(total=total, initial=min(total, learner.num_timesteps), unit="step",
+              desc=f"{config.algo} training", unit_scale=True, file=sys.stderr,
+              disable=not progress) as bar:
+        while learner.num_timesteps < total:
+            # each call continues the last one exactly (reset_num_timesteps=False)
+            learner.learn(total_timesteps=min(segment, total - learner.num_timesteps),
+                          reset_num_timesteps=False, progress_bar=False,
+                          callback=_progress_bar(bar))
+            if learner.num_timesteps < total and config.algo == "ppo":
+                _checkpoint(ckpt, learner, env, curve)
     train_s = time.perf_counter() - t0
     limit = env.e.limit
     _save_policy(os.path.join(out, "policy.npz"), learner, config, limit)
@@ -310,4 +391,6 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
                "platform": machine.describe(),
                "wall_s": {"training": train_s, "total": time.perf_counter() - t0}}
     terrain_mod.write_json_atomic(summary_path, summary)
+    if os.path.exists(ckpt):  # the finished run needs it no more
+        os.remove(ckpt)
     return summary
