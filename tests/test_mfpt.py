@@ -44,6 +44,24 @@ def test_two_cell_chain_in_closed_form():
     assert np.allclose(d - q.toarray() @ d, v)
 
 
+@pytest.mark.parametrize("leak", [0.2, 1e-4])  # 1e-4: an MFPT of ~10^4 strides
+def test_first_passage_equals_a_dense_solve_on_a_mesh_like_chain(leak):
+    """Each cell moves to a few near cells (a chain on a ring of 400 cells) and fails with
+    a small, uneven probability: the iterative solve equals the dense one."""
+    rng = np.random.default_rng(1)
+    n = 400
+    rows = np.repeat(np.arange(n), 5)
+    cols = (rows + rng.integers(-3, 4, rows.size)) % n
+    vals = rng.random(rows.size)
+    q = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+    q = sp.diags(1.0 / np.asarray(q.sum(axis=1)).ravel()) @ q
+    q = sp.diags(1.0 - leak * rng.random(n)) @ q
+    v = rng.random(n)
+    dense = np.linalg.solve(np.eye(n) - q.toarray(), np.stack([np.ones(n), v], axis=1))
+    assert np.allclose(markov.first_passage(q), dense[:, 0], rtol=1e-9, atol=0)
+    assert np.allclose(markov.first_passage(q, v), dense[:, 1], rtol=1e-9, atol=0)
+
+
 def test_cells_that_never_fail_have_infinite_mfpt():
     q = sp.csr_matrix(np.array([[0.5, 0.0], [0.0, 1.0]]))
     m = markov.first_passage(q)
