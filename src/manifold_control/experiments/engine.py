@@ -425,9 +425,12 @@ class Experiment(rundir.RunDir):
                                         seed=cfg.seed))
 
         def run(jobs: list[tuple], desc: str) -> dict:
+            """Every job's estimate, less its timings (``summary.json`` holds results only:
+            the same seed gives the same summary; the cached files keep them)."""
             with self.bar(len(jobs), desc) as bar:
-                return dict(zip([(j[0], j[2]) for j in jobs], self.map(estimate, jobs, bar),
-                                strict=True))
+                rows = self.map(estimate, jobs, bar)
+            return {(j[0], j[2]): {k: v for k, v in r.items() if k not in ("wall_s", "total_s")}
+                    for j, r in zip(jobs, rows, strict=True)}
 
         done = run([(label, m, name, cfg.stride_budget) for label, m in models.items()
                     for name in everyone], "MFPT")
