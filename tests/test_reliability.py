@@ -417,3 +417,26 @@ def test_ctrl_c_while_the_command_starts(tmp_path):
     # SIGINT while JAX is being imported: once its library is mapped into the process
     wait_for(proc, lambda: "jaxlib" in open(f"/proc/{proc.pid}/maps").read(), "JAX import")
     interrupt(proc, tmp_path / "err")
+
+
+def test_a_run_made_before_later_settings_resumes_with_them(tmp_path):
+    """A stored configuration lacking only the settings its class names as later ones
+    (the MFPT phase's) resumes, and gains them; any other difference is still refused."""
+    from manifold_control.experiments import compass
+    from manifold_control.experiments import config as config_mod
+
+    config = compass.CompassConfig.quick()
+    full = config_mod.to_dict(config)
+    old = {k: v for k, v in full.items() if k not in compass.CompassConfig.LATER_SETTINGS}
+    out = tmp_path / "run"
+    out.mkdir()
+    terrain.write_json_atomic(out / "config.json", old)
+    with rundir.RunDir(str(out), config, "compass", progress=False):
+        pass
+    assert json.loads((out / "config.json").read_text()) == full
+    assert "gained the settings mfpt, mfpt_std" in (out / "log.txt").read_text()
+    other = tmp_path / "other"
+    other.mkdir()
+    terrain.write_json_atomic(other / "config.json", {**old, "seed": 7})
+    with pytest.raises(rundir.InputError, match="different configuration"):
+        rundir.RunDir(str(other), config, "compass", progress=False)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -60,6 +61,10 @@ class TrialConfig:
 @dataclass(frozen=True)
 class CompassConfig:
     """Every parameter of the compass experiment, with the paper's values as defaults."""
+
+    #: settings added after runs were made with this configuration; a stored
+    #: configuration without them resumes (:meth:`RunDir._check_config`)
+    LATER_SETTINGS: ClassVar[tuple[str, ...]] = ("mfpt", "mfpt_std")
 
     seed: int = 0
     dt: float = 1e-2  #: RK4 step of every simulation (passive period error 2e-8 s)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -58,6 +59,10 @@ class RabbitTrialConfig:
 @dataclass(frozen=True)
 class RabbitConfig:
     """Every parameter of the RABBIT experiment, with the paper's values as defaults."""
+
+    #: settings added after runs were made with this configuration; a stored
+    #: configuration without them resumes (:meth:`RunDir._check_config`)
+    LATER_SETTINGS: ClassVar[tuple[str, ...]] = ("mfpt", "mfpt_std")
 
     seed: int = 0
     dt: float = 2e-3  #: RK4 step of every simulation (and of the gradients)

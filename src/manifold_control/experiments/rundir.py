@@ -411,10 +411,21 @@ class RunDir:
         return stored
 
     def _check_config(self) -> None:
+        """Write ``config.json``, or check that it holds this configuration. Settings the
+        configuration names in ``LATER_SETTINGS`` (added after runs were made with it, and
+        read only by phases that come after every older one) may be missing from a
+        stored configuration: the run then resumes with today's values, written in."""
         path = self.path("config.json")
         data = config_mod.to_dict(self.config)
         if os.path.exists(path):
-            if self._load_json("config.json") != data:
+            stored = self._load_json("config.json")
+            later = [k for k in getattr(self.config, "LATER_SETTINGS", ())
+                     if isinstance(stored, dict) and k not in stored and k in data]
+            if later and {k: v for k, v in data.items() if k not in later} == stored:
+                terrain_mod.write_json_atomic(path, data)
+                self.log(f"config.json gained the settings {', '.join(later)}")
+                return
+            if stored != data:
                 raise InputError(f"{self.out} holds a run with a different configuration; "
                                  "use another --out or the same options")
             return
