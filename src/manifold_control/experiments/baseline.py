@@ -162,7 +162,7 @@ def _write_npz_atomic(path: str, meta: dict, arrays: dict[str, np.ndarray]) -> N
     os.replace(tmp, path)
 
 
-def _checkpoint(path: str, learner, env, curve: list) -> None:
+def _checkpoint(path: str, learner, env, curve: list, train_s: float) -> None:
     """Everything PPO's next rollout depends on, as arrays and JSON (``DIR/checkpoint.npz``):
     the policy's and the optimizer's tensors, torch's and numpy's global random states,
     every episode in flight (state, clock, terrain, random generator) and the counters,
@@ -187,14 +187,15 @@ def _checkpoint(path: str, learner, env, curve: list) -> None:
             "n_updates": int(learner._n_updates), "episode_num": int(learner._episode_num),
             "param_groups": opt["param_groups"], "opt_keys": sorted(opt["state"]),
             "numpy_rng": [mt[0], int(mt[2]), int(mt[3]), float(mt[4])],
-            "sim_s": env.sim_s, "outcome": list(e.outcome),
+            "sim_s": env.sim_s, "train_s": train_s, "outcome": list(e.outcome),
             "grounds": [g.to_json() for g in e.grounds],
             "env_rngs": [r.bit_generator.state for r in env.rngs], "curve": curve}
     _write_npz_atomic(path, meta, arrays)
 
 
-def _restore(path: str, learner, env, curve: list) -> None:
-    """Load :func:`_checkpoint`'s file into a freshly built learner and environment."""
+def _restore(path: str, learner, env, curve: list) -> float:
+    """Load :func:`_checkpoint`'s file into a freshly built learner and environment;
+    returns the wall seconds of training before it."""
     import torch
 
     with np.load(path, allow_pickle=False) as data:
@@ -224,6 +225,7 @@ def _restore(path: str, learner, env, curve: list) -> None:
     learner._last_obs = env._obs()
     learner._last_episode_starts = arrays["episode_starts"]
     curve[:] = [tuple(c) for c in meta["curve"]]
+    return float(meta["train_s"])
 
 
 def _save_policy(path: str, learner, config: BaselineConfig, limit: float) -> None:
@@ -359,11 +361,11 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
         learner = sb3.SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0,
                           learning_starts=min(1000, total // 2))
     ckpt = os.path.join(out, CHECKPOINT)
-    segment = total
+    segment, trained_before = total, 0.0
     if config.algo == "ppo":  # PPO is checkpointed at rollout boundaries (SAC is not)
         segment = CHECKPOINT_ROLLOUTS * n_steps * config.n_envs
         if os.path.exists(ckpt):
-            _restore(ckpt, learner, env, curve)
+            trained_before = _restore(ckpt, learner, env, curve)
     from tqdm import tqdm
 
     with tqdm(total=total, initial=min(total, learner.num_timesteps), unit="step",
@@ -375,8 +377,9 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
                           reset_num_timesteps=False, progress_bar=False,
                           callback=_progress_bar(bar))
             if learner.num_timesteps < total and config.algo == "ppo":
-                _checkpoint(ckpt, learner, env, curve)
-    train_s = time.perf_counter() - t0
+                _checkpoint(ckpt, learner, env, curve,
+                            trained_before + time.perf_counter() - t0)
+    train_s = trained_before + time.perf_counter() - t0  # over every part
     limit = env.e.limit
     _save_policy(os.path.join(out, "policy.npz"), learner, config, limit)
     _learning_curve(os.path.join(out, "learning_curve.png"), curve, config)
@@ -389,7 +392,8 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
                "simulated_seconds": float(env.sim_s), "env_steps": int(learner.num_timesteps),
                "episodes": len(curve), "figures": ["learning_curve.png"],
                "platform": machine.describe(),
-               "wall_s": {"training": train_s, "total": time.perf_counter() - t0}}
+               "wall_s": {"training": train_s,
+                          "total": trained_before + time.perf_counter() - t0}}
     terrain_mod.write_json_atomic(summary_path, summary)
     if os.path.exists(ckpt):  # the finished run needs it no more
         os.remove(ckpt)
