@@ -170,6 +170,26 @@ def _arrays(params: ManifoldParams, ring_id: np.ndarray) -> dict[str, np.ndarray
     return arrays
 
 
+def write_npz_atomic(path: str | os.PathLike, arrays: dict[str, np.ndarray], *,
+                     compressed: bool = True) -> None:
+    """Write named arrays (no pickles) to ``path`` atomically: a temporary file in the
+    same folder, flushed to disk, then renamed over ``path``, so ``path`` is either the
+    old file or the complete new one; the temporary file is removed on any failure."""
+    directory, name = os.path.split(os.path.abspath(os.fspath(path)))
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            (np.savez_compressed if compressed else np.savez)(f, **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes it private
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 def save_controller(
     path: str | os.PathLike,
     params: ManifoldParams,
@@ -229,19 +249,7 @@ def save_controller(
     if problem:
         raise ControllerFileError(f"controller file {path}: {problem}")
     arrays["metadata"] = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
-    directory, name = os.path.split(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_npz_atomic(path, arrays)
     return ControllerFile(make_params(**{k: arrays[k] for k in _FLOAT_KEYS}), ring_id, meta)
 
 

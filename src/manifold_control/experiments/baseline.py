@@ -33,6 +33,7 @@ import numpy as np
 
 from manifold_control import machine
 from manifold_control import terrain as terrain_mod
+from manifold_control.control import files
 from manifold_control.envs import WalkerEnv
 from manifold_control.envs.episodes import Episodes, draw_terrain
 from manifold_control.envs.policies import evaluate
@@ -154,12 +155,9 @@ def _progress_bar(bar):
 
 def _write_npz_atomic(path: str, meta: dict, arrays: dict[str, np.ndarray]) -> None:
     """``path``: a JSON metadata record and named arrays (never a pickle), atomically."""
-    folder = os.path.dirname(os.path.abspath(path))
-    tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}")
-    with open(tmp, "wb") as fh:
-        np.savez(fh, metadata=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
-                 **arrays)
-    os.replace(tmp, path)
+    files.write_npz_atomic(path, {
+        "metadata": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays},
+        compressed=False)
 
 
 def _checkpoint(path: str, learner, env, curve: list, train_s: float) -> None:
