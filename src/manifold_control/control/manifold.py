@@ -267,9 +267,20 @@ def features(params: ManifoldParams, x: Array) -> Array:
 def action(params: ManifoldParams, x: Array) -> Array:
     """The manifold-control action ``u(x)`` (eqs. 1-3), dense over all PEs.
 
-    The log-weights enter relative to the largest (and that difference is computed from
-    center differences), so far from every PE the result is still finite and accurate:
-    the mixture of the nearest PEs' local policies.
+    Written so that XLA sees matrix products: with ``r`` the mean scaled center,
+    ``y = M x - r`` and ``z_i = M c_i - r``,
+
+    * ``log w_i + p_i = sigma (2 z_i . y - |z_i|^2) + p_i`` plus the PE-independent
+      ``-sigma |y|^2``, which cancels in eq. 3 (eq. 2);
+    * ``mu_i = (G_i[0] - z_i^T G_i[1:]) + y^T G_i[1:]`` (eq. 1), so
+      ``u = sum_i a_i (G_i[0] - z_i^T G_i[1:]) + y^T sum_i a_i G_i[1:]``, with ``a_i``
+      the normalized weights (eq. 3).
+
+    Under ``vmap`` over states the PE sums become two (B, N) matrix products instead of a
+    (B, N, n) gather and N small products per state. Centering on ``r`` keeps the
+    rounding of the log-weights at ``eps sigma |y| |z_i|``, the size of the differences
+    of centers, so far from every PE the result is still finite and accurate: the
+    mixture of the nearest PEs' local policies.
 
     Args:
         params: the controller.
@@ -278,7 +289,17 @@ def action(params: ManifoldParams, x: Array) -> Array:
     Returns:
         (m,) action.
     """
-    return _mix(*_offsets_and_relative_log_weights(params, x), params.gains)[0]
+    zc = params.centers * params.scale
+    ref = jax.lax.stop_gradient(jnp.mean(zc, axis=0))  # u does not depend on it
+    z = zc - ref
+    y = x * params.scale - ref
+    log_w = params.sigma * (2.0 * (z @ y) - jnp.sum(z * z, axis=-1)) + params.log_prior
+    w = jnp.exp(log_w - jax.lax.stop_gradient(jnp.max(log_w)))  # u is invariant to the shift
+    a = w / jnp.sum(w)
+    slopes = params.gains[:, 1:, :]
+    bias = params.gains[:, 0, :] - jnp.sum(z[:, :, None] * slopes, axis=1)
+    mixed_slopes = (a @ slopes.reshape(slopes.shape[0], -1)).reshape(slopes.shape[1:])
+    return a @ bias + jnp.sum(y[:, None] * mixed_slopes, axis=0)
 
 
 def action_gain_jacobian(params: ManifoldParams, x: Array) -> Array:
