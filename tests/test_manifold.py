@@ -238,8 +238,8 @@ def test_jit_and_vmap_equal_eager():
     batched = jax.jit(jax.vmap(mf.action, (None, 0)))(p, states)
     # batched, the PE sums are matrix products that round in another order; 1e3 scaled
     # units from every PE, eq. 3 amplifies the log-weights' rounding (eps sigma |y| |z|)
-    np.testing.assert_allclose(batched[:8], eager[:8], rtol=1e-13)
-    np.testing.assert_allclose(batched[8:], eager[8:], rtol=1e-10)
+    assert rel_err(batched[:8], eager[:8]) < 1e-13
+    assert rel_err(batched[8:], eager[8:]) < 1e-10
     np.testing.assert_allclose(
         jax.jit(mf.features)(p, states[0]), mf.features(p, states[0]), rtol=1e-13
     )

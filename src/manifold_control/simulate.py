@@ -362,6 +362,20 @@ def n_chunks_for(n_steps: int, options: SimOptions) -> int:
     return -(-n_steps // _CHUNK) + -(-max_impacts * (_CHUNK - 1) // _CHUNK) + 1
 
 
+def _resolve_if_pending(resolve: Callable, c: _Carry, empty: Array) -> tuple[_Carry, Array]:
+    """``resolve(c)`` if ``c.pending``, else ``(c, empty)``: a while_loop of 0 or 1 trips.
+
+    Under ``vmap`` a ``lax.cond`` becomes a select that runs the impact branch for every
+    trajectory at every chunk's end; this loop runs it only when some trajectory of the
+    batch has an impact pending, and keeps the others' carry, as the select would. A
+    ``while_loop`` has no reverse-mode derivative, so only ``early_exit`` rollouts use it.
+    """
+
+    # resolve() clears ``pending``: the loop ends after one trip
+    return lax.while_loop(lambda state: state[0].pending, lambda state: resolve(state[0]),
+                          (c, empty))
+
+
 def _rollout(params, x0, ground, foot0, goal_x, limits=None, *, walker, policy, n_steps,
              options, reward):
     """The rollout itself (see :func:`rollout`); array arguments first, for ``vmap``.
@@ -396,7 +410,10 @@ def _rollout(params, x0, ground, foot0, goal_x, limits=None, *, walker, policy, 
     def outer(c, _):
         c, dense = lax.scan(inner, c, None, length=_CHUNK)
         empty = jnp.full((width,), jnp.nan, x0.dtype)
-        c, row = lax.cond(c.pending, resolve_remat, lambda c: (c, empty), c)
+        if early_exit:
+            c, row = _resolve_if_pending(resolve, c, empty)
+        else:
+            c, row = lax.cond(c.pending, resolve_remat, lambda c: (c, empty), c)
         return c, (row, ~jnp.isnan(row[0]), dense)
 
     if early_exit:
