@@ -98,8 +98,9 @@ def time_strides(path: str, batch: int, std: float, repeats: int, single: int,
     """Batched and single stride costs (µs per stride) of the controller file ``path``."""
     walker, policy, params, x0 = walking.load_named_controller(path)
     incline = walking.controller_incline(path)
+    one = mfpt.Strides(walker, policy, params, chunk=1, threads=1)
     strides = mfpt.Strides(walker, policy, params, chunk=batch, threads=1)
-    x = np.repeat(mfpt.settle(strides, x0, incline)[None], batch, axis=0)
+    x = np.repeat(mfpt.settle(one, x0, incline)[None], batch, axis=0)
     grounds = st.slope_ground(incline + std * rng.standard_normal(batch))
     strides(x, grounds)  # compile
     best = np.inf
@@ -107,7 +108,6 @@ def time_strides(path: str, batch: int, std: float, repeats: int, single: int,
         t = time.perf_counter()
         res = strides(x, grounds)
         best = min(best, time.perf_counter() - t)
-    one = mfpt.Strides(walker, policy, params, chunk=1, threads=1)
     one(x[:1], (grounds.xs[:1], grounds.ys[:1]))  # compile
     t = time.perf_counter()
     for i in range(single):
@@ -134,8 +134,9 @@ def main() -> None:
     comp_path = args.composite or os.path.join(args.run, "composite.npz")
     for p in (ring_path, comp_path):
         if not os.path.isfile(p):
-            sys.exit(f"bench_composite.py: error: {p} not found (run `manifold-control "
-                     f"reproduce compass` first, or pass --ring and --composite)")
+            print(f"bench_composite.py: error: {p} not found (run `manifold-control "
+                  f"reproduce compass` first, or pass --ring and --composite)", file=sys.stderr)
+            sys.exit(2)
     rng = np.random.default_rng(0)
     ring = time_strides(ring_path, args.batch, args.std, args.repeats, args.single, rng)
     comp = time_strides(comp_path, args.batch, args.std, args.repeats, args.single, rng)

@@ -67,7 +67,8 @@ class StrideBatch:
 @dataclass(frozen=True)
 class Strides:
     """Batched strides of one controller; batches are cut into pieces of ``chunk`` rows
-    (the last one padded) so that every call reuses one compiled program, and the pieces
+    (the last one padded) so that every call reuses one compiled program (a single row,
+    as in :func:`settle`, runs alone in a program of its own), and the pieces
     run on ``threads`` threads at once (default: one per CPU core; a compiled call runs
     without Python's lock, so the pieces of one batch use every core)."""
 
@@ -87,7 +88,8 @@ class Strides:
     def _piece(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
         """One padded piece of at most ``chunk`` rows: its columns of :class:`StrideBatch`."""
         rows = x.shape[0]
-        take = np.concatenate([np.arange(rows), np.full(self.chunk - rows, rows - 1)])
+        size = 1 if rows == 1 else self.chunk  # one stride (settling) is not padded
+        take = np.concatenate([np.arange(rows), np.full(size - rows, rows - 1)])
         res = simulate.rollout_batch(
             self.walker, self.policy, self.params, jnp.asarray(x[take]),
             ground=terrain_mod.Terrain(jnp.asarray(xs[take]), jnp.asarray(ys[take])),
