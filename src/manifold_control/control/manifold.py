@@ -278,9 +278,10 @@ def action(params: ManifoldParams, x: Array) -> Array:
 
     Under ``vmap`` over states the PE sums become two (B, N) matrix products instead of a
     (B, N, n) gather and N small products per state. Centering on ``r`` keeps the
-    rounding of the log-weights at ``eps sigma |y| |z_i|``, the size of the differences
-    of centers, so far from every PE the result is still finite and accurate: the
-    mixture of the nearest PEs' local policies.
+    rounding of the log-weights at about ``eps sigma |y| |z_i|``, with ``|z_i|`` at most
+    the spread of the centers: near the PEs of a compass composite the action is within
+    ~5e-12 relative of eq. 3 in exact arithmetic, and far from every PE it is still
+    finite and accurate, the mixture of the nearest PEs' local policies.
 
     Args:
         params: the controller.
