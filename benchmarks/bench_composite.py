@@ -98,9 +98,9 @@ def time_strides(path: str, batch: int, std: float, repeats: int, single: int,
     """Batched and single stride costs (µs per stride) of the controller file ``path``."""
     walker, policy, params, x0 = walking.load_named_controller(path)
     incline = walking.controller_incline(path)
-    one = mfpt.Strides(walker, policy, params, chunk=1, threads=1)
     strides = mfpt.Strides(walker, policy, params, chunk=batch, threads=1)
-    x = np.repeat(mfpt.settle(one, x0, incline)[None], batch, axis=0)
+    # one row runs unpadded, so settling also compiles the single-stride program
+    x = np.repeat(mfpt.settle(strides, x0, incline)[None], batch, axis=0)
     grounds = st.slope_ground(incline + std * rng.standard_normal(batch))
     strides(x, grounds)  # compile
     best = np.inf
@@ -108,10 +108,9 @@ def time_strides(path: str, batch: int, std: float, repeats: int, single: int,
         t = time.perf_counter()
         res = strides(x, grounds)
         best = min(best, time.perf_counter() - t)
-    one(x[:1], (grounds.xs[:1], grounds.ys[:1]))  # compile
     t = time.perf_counter()
     for i in range(single):
-        one(x[i:i + 1], (grounds.xs[i:i + 1], grounds.ys[i:i + 1]))
+        strides(x[i:i + 1], (grounds.xs[i:i + 1], grounds.ys[i:i + 1]))
     single_s = (time.perf_counter() - t) / single
     return {"pes": int(params.centers.shape[0]), "incline": incline,
             "us_per_stride": 1e6 * best / batch, "single_us_per_stride": 1e6 * single_s,
