@@ -231,6 +231,30 @@ def test_gain_jacobian_matches_differences_and_autodiff():
         assert rel_err(np.einsum("jikl,ikl->j", jac, v), fd) < 1e-7
 
 
+def test_derivatives_primal_and_gradient_agree_with_action():
+    """The derivative rule (custom_jvp) differentiates eq. 3 in another written form:
+    its primal output is eq. 3, and its reverse-mode gradient in every parameter matches
+    central differences of :func:`action` itself."""
+    p, _ = ring_params(m=2)
+    rng = np.random.default_rng(3)
+    for x in near_states(p, 3):
+        value, pullback = jax.vjp(mf.action, p, jnp.asarray(x))
+        assert rel_err(value, _act(p, x)) < 1e-11
+        cot = jnp.array([1.0, -0.5])
+        g_params, g_x = pullback(cot)
+        for name in ("centers", "gains", "scale", "sigma"):
+            v = rng.normal(size=np.shape(getattr(p, name)))
+            h = 1e-6 * max(1.0, float(np.max(np.abs(getattr(p, name)))))
+
+            def moved(t, name=name, v=v):
+                return p._replace(**{name: getattr(p, name) + t * v})
+
+            fd = (_act(moved(h), x) - _act(moved(-h), x)) @ np.asarray(cot) / (2 * h)
+            ad = float(np.sum(np.asarray(getattr(g_params, name)) * v))
+            assert abs(ad - fd) <= 1e-6 * max(abs(fd), 1e-3), name
+        np.testing.assert_allclose(g_x, np.asarray(cot) @ np.asarray(_jac(p, x)), rtol=1e-10)
+
+
 def test_jit_and_vmap_equal_eager():
     p, _ = ring_params(m=2)
     states = np.concatenate([near_states(p, 8), far_states(p, 4)])

@@ -264,6 +264,7 @@ def features(params: ManifoldParams, x: Array) -> Array:
     return _mix_features(*_offsets_and_relative_log_weights(params, x))[0]
 
 
+@jax.custom_jvp
 def action(params: ManifoldParams, x: Array) -> Array:
     """The manifold-control action ``u(x)`` (eqs. 1-3), dense over all PEs.
 
@@ -283,6 +284,12 @@ def action(params: ManifoldParams, x: Array) -> Array:
     ~5e-12 relative of eq. 3 in exact arithmetic, and far from every PE it is still
     finite and accurate, the mixture of the nearest PEs' local policies.
 
+    Derivatives (``custom_jvp``; forward and reverse, in ``x`` and ``params``) are those
+    of the same eq. 3 written with offsets to every center (``mu_i`` from ``M (x - c_i)``,
+    log-weights relative to the largest): reverse mode through that form is 15-20%
+    cheaper than through the matrix products (the RABBIT gradient, ``docs/benchmarks.md``).
+    The primal output of a derivative is that form's, within ~5e-12 relative of this one.
+
     Args:
         params: the controller.
         x: (n,) state.
@@ -301,6 +308,18 @@ def action(params: ManifoldParams, x: Array) -> Array:
     bias = params.gains[:, 0, :] - jnp.sum(z[:, :, None] * slopes, axis=1)
     mixed_slopes = (a @ slopes.reshape(slopes.shape[0], -1)).reshape(slopes.shape[1:])
     return a @ bias + jnp.sum(y[:, None] * mixed_slopes, axis=0)
+
+
+def _action_by_centers(params: ManifoldParams, x: Array) -> Array:
+    """Eq. 3 from the offsets to every center and their relative log-weights: the form
+    :func:`action` is differentiated through (see its docstring)."""
+    d, rel = _offsets_and_relative_log_weights(params, x)
+    return _mix(d, rel, params.gains)[0]
+
+
+@action.defjvp
+def _action_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
+    return jax.jvp(_action_by_centers, primals, tangents)
 
 
 def action_gain_jacobian(params: ManifoldParams, x: Array) -> Array:
