@@ -211,7 +211,8 @@ def cmd_reproduce(args: argparse.Namespace) -> None:
     config = registry.build_config(
         args.experiment, quick=args.quick, seed=args.seed,
         options={k: getattr(args, k) for k in registry.EXPERIMENT_OPTIONS})
-    summary = spec.run(args.out, config, progress=not args.quiet, workers=args.workers)
+    summary = spec.EXPERIMENT.start(args.out, config, progress=not args.quiet,
+                                    workers=args.workers)
     if args.profile:
         from manifold_control import profiling
         from manifold_control.experiments import rundir

@@ -288,10 +288,10 @@ def score_on_trials(model: str, act, *, control_period: float = 0.01,
     of the policy ``act(observations) -> torques`` walking through the environment
     (:func:`~manifold_control.envs.policies.evaluate`), from ``state`` (default: the
     environment's start state)."""
-    experiment = registry.experiment(model)
+    spec = registry.experiment(model).EXPERIMENT
     env = WalkerEnv(model, control_period=control_period)
     trials = {}
-    for kind, grounds in experiment.EXPERIMENT.trial_terrains(experiment.CONFIG()).items():
+    for kind, grounds in spec.trial_terrains(spec.config_class()).items():
         scored = evaluate(env, act, grounds[:terrains] if terrains else grounds, state=state)
         trials[kind] = {"success_rate": scored["success_rate"],
                         "outcomes": scored["outcomes"], "n": scored["n"],
@@ -386,7 +386,7 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
     sampled = score_policy(learner.policy, config, limit, deterministic=False)
     summary = {"schema": SCHEMA, "config": asdict(config), "trials": trials,
                "trials_stochastic": sampled,
-               "trial_first_seed": experiment.CONFIG().trials.first_seed,
+               "trial_first_seed": experiment.EXPERIMENT.config_class().trials.first_seed,
                "simulated_seconds": float(env.sim_s), "env_steps": int(learner.num_timesteps),
                "episodes": len(curve), "figures": ["learning_curve.png"],
                "platform": machine.describe(),

@@ -28,7 +28,6 @@ from typing import ClassVar
 import numpy as np
 
 from manifold_control import simulate
-from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import engine
@@ -106,7 +105,7 @@ class CompassConfig:
 class CompassExperiment(engine.Experiment):
     """The compass spec of :class:`~manifold_control.experiments.engine.Experiment`."""
 
-    walker_name = CompassGait.name
+    walker_name, title, config_class = CompassGait.name, "compass gait", CompassConfig
     showcase_figure, showcase_every = "fig2_rough_terrain.png", 0.25
     gif_options = {"fps": 10, "speedup": 3.0}
     projections = ((0, 2, "stance leg: θ_st vs dθ_st"), (1, 3, "swing leg: θ_sw vs dθ_sw"))
@@ -131,29 +130,10 @@ class CompassExperiment(engine.Experiment):
                 engine.Branch("up", 2, cfg.up_step, cfg.up_iterations, "shaping up",
                               meta={"branch": "up"})]
 
-    def ring_name(self, branch, k):
-        return "ring_start" if k == 0 else f"ring_{branch.name}_{k:02d}"
-
     def learner(self, branch):
         cfg = self.config
         return random_search.make_improve(self.walker, self.reward, config=cfg.search,
                                           dt=cfg.dt, seed=(cfg.seed, branch.seed_id))
-
-    def margin_options(self, incline):
-        cfg = self.config
-        span = cfg.margin_span
-        if cfg.margin_window is not None:
-            span = (max(span[0], incline - cfg.margin_window),
-                    min(span[1], incline + cfg.margin_window))
-        return {"span": span, "step": cfg.margin_step,
-                "refine_points": cfg.margin_refine_points}
-
-    def jobs(self, rings, extra):
-        return [engine.Job(engine.Controller.of_ring(name, ring), ring.incline,
-                           {"iteration": ring.iteration}) for name, ring in rings]
-
-    def choose(self, rings, extra, measured):
-        return [name for name, _ in rings], "every ring (Sec. III-C.2)", None
 
     def composite_job(self, comp, start, by_name, chosen):
         incline = self.config.start_incline
@@ -192,14 +172,8 @@ class CompassExperiment(engine.Experiment):
         return {"n": t.terrains, "first_seed": t.first_seed, "extreme": t.extreme,
                 "step": t.step}
 
-    def mfpt_terrains(self):
-        cfg, t = self.config, self.config.trials
-        return {"iid": st.IidSlopes(cfg.start_incline, cfg.mfpt_std, seed=cfg.mfpt.seed),
-                "walk": st.InclineWalk(t.extreme, 0.0, t.step, (t.min_length, t.max_length),
-                                       seed=cfg.mfpt.seed)}
-
-    def mfpt_sigma_mean(self):
-        return self.config.start_incline
+    def trial_range(self):
+        return self.config.trials.extreme, 0.0
 
     def figure_texts(self, res, walk):
         ext = self.config.trials.extreme
@@ -208,17 +182,12 @@ class CompassExperiment(engine.Experiment):
         return {
             "showcase": "composite manifold controller on rough terrain "
                         f"(0 to {ext} rad), blind: {walk.outcome}",
-            "margin_entries": [{"label": m["name"].replace("ring_", ""),
-                                "incline": m["incline"], "lower": m["margins"]["lower"],
-                                "upper": m["margins"]["upper"]} for m in res.measured],
             "margins": {"passive": (passive["lower"], passive["upper"])
                         if passive["lower"] is not None else None,
                         "title": "compass gait: 10 s stability margins of every ring"},
             "projected": (rings, [f"{ring.incline:+.3f}" for ring in rings]),
             "kinds": {"round_trip": f"round trip 0 → {ext} → 0",
-                      "descent": f"descent 0 → {ext}"},
-            "success": "compass gait: success over "
-                       f"{self.config.trials.terrains} random rough terrains"}
+                      "descent": f"descent 0 → {ext}"}}
 
     def summary(self, res):
         coverage = engine.coverage(res.measured)
@@ -236,26 +205,14 @@ class CompassExperiment(engine.Experiment):
             "rough_terrain_descent_stats": res.trials.get("descent_stats"),
             "branches_stopped": res.stopped}
 
+    @classmethod
+    def configure(cls, config: CompassConfig, *, batch: int | None = None) -> CompassConfig:
+        """The command line's compass options: ``--batch``, candidates per search round."""
+        if batch:
+            config = dataclasses.replace(config, search=dataclasses.replace(config.search,
+                                                                            batch=batch))
+        return config
+
 
 EXPERIMENT = CompassExperiment
-
-
-def run(out: str, config: CompassConfig = CompassConfig(), *, progress: bool = True,
-        workers: int | None = None) -> dict:
-    """Run (or resume) the whole experiment into directory ``out``; returns the summary.
-
-    ``workers``: threads for independent pieces (the two shaping branches, the rings'
-    margins, the trials; ``None``: one per core); the result does not depend on it.
-    """
-    return CompassExperiment(out, config, progress, workers).run()
-
-
-CONFIG = CompassConfig
-
-
-def configure(config: CompassConfig, *, batch: int | None = None) -> CompassConfig:
-    """The command line's compass options: ``--batch``, candidates per search round."""
-    if batch:
-        config = dataclasses.replace(config, search=dataclasses.replace(config.search,
-                                                                        batch=batch))
-    return config
+run = CompassExperiment.start

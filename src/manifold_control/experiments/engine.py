@@ -133,6 +133,8 @@ class Experiment(rundir.RunDir):
     """The protocol; a spec sets the class attributes and fills in the hooks."""
 
     walker_name: ClassVar[str]
+    title: ClassVar[str]  #: the walker in the figures' titles
+    config_class: ClassVar[type]  #: the spec's configuration (a frozen dataclass)
     #: Fig. 2/3: the showcase walk's figure file, its frame spacing (s), the GIF's options
     showcase_figure: ClassVar[str] = "fig2_rough_terrain.png"
     showcase_every: ClassVar[float] = 0.25
@@ -156,23 +158,36 @@ class Experiment(rundir.RunDir):
         raise NotImplementedError
 
     def ring_name(self, branch: Branch, k: int) -> str:
-        raise NotImplementedError
+        """The file name of iteration ``k`` of a branch (0: the initial ring)."""
+        return "ring_start" if k == 0 else f"ring_{branch.name}_{k:02d}"
 
     def learner(self, branch: Branch) -> shaping.Improve:
         raise NotImplementedError
 
     def margin_options(self, incline: float) -> dict:
-        """``span``, ``step``, ``refine_rounds``, ``refine_points`` of a margin test."""
-        raise NotImplementedError
+        """The margin test's options, from the configuration's ``margin_span``,
+        ``margin_step``, ``margin_refine_points`` and, where it has them,
+        ``margin_refine_rounds`` and ``margin_window`` (the span clipped to the incline
+        +- this)."""
+        cfg = self.config
+        span, window = cfg.margin_span, getattr(cfg, "margin_window", None)
+        if window is not None:
+            span = (max(span[0], incline - window), min(span[1], incline + window))
+        rounds = getattr(cfg, "margin_refine_rounds", None)
+        return ({"span": span, "step": cfg.margin_step, "refine_points": cfg.margin_refine_points}
+                | ({} if rounds is None else {"refine_rounds": rounds}))
 
     def jobs(self, rings: list[Named], extra: list[Named]) -> list[Job]:
-        """Every measurement, in the order of :attr:`Result.measured`."""
-        raise NotImplementedError
+        """Every measurement, in the order of :attr:`Result.measured` (by default: every
+        ring's, with its iteration)."""
+        return [Job(Controller.of_ring(name, ring), ring.incline, {"iteration": ring.iteration})
+                for name, ring in rings + extra]
 
     def choose(self, rings: list[Named], extra: list[Named], measured: list[dict]
                ) -> tuple[list[str], str, dict | None]:
-        """(names of the composite's rings, the rule in words, candidates' tests or None)."""
-        raise NotImplementedError
+        """(names of the composite's rings, the rule in words, candidates' tests or None);
+        by default every ring, as in the paper's compass experiment."""
+        return [name for name, _ in rings + extra], "every ring (Sec. III-C.2)", None
 
     def composite_job(self, comp: Controller, start: ring_mod.Ring, by_name: dict,
                       chosen: list[str]) -> Job:
@@ -198,19 +213,48 @@ class Experiment(rundir.RunDir):
     def terrains_info(self) -> dict:
         raise NotImplementedError
 
+    def trial_range(self) -> tuple[float, float]:
+        """The lowest and highest incline of the trial terrains."""
+        raise NotImplementedError
+
     def mfpt_terrains(self) -> dict[str, st.Model]:
-        """``{label: stochastic terrain}`` of the MFPT tables (none: no MFPT phase)."""
-        return {}
+        """``{label: stochastic terrain}`` of the MFPT tables: ``iid`` slopes
+        N(``start_incline``, ``mfpt_std``^2), and ``walk``, the trials' kind of terrain made
+        stationary (a random walk of the incline over :meth:`trial_range` in the trials'
+        steps and tile lengths)."""
+        cfg, t = self.config, self.config.trials
+        return {"iid": st.IidSlopes(cfg.start_incline, cfg.mfpt_std, seed=cfg.mfpt.seed),
+                "walk": st.InclineWalk(*self.trial_range(), t.step, (t.min_length, t.max_length),
+                                       seed=cfg.mfpt.seed)}
 
     def mfpt_sigma_mean(self) -> float | None:
         """Mean incline of the MFPT-against-sigma figure's i.i.d. slopes (None: no figure)."""
-        return None
+        return self.config.start_incline
+
+    def margin_label(self, measured: dict) -> str:
+        """A measurement's label on the margins figure (Fig. 4)."""
+        return measured["name"].replace("ring_", "")
 
     def figure_texts(self, res: Result, walk: walking.WalkResult) -> dict:
         """Titles and labels: ``showcase``, ``margins`` (kwargs of ``margins_plot``),
-        ``margin_entries``, ``projected`` (rings, labels), ``kinds`` ({kind: label}),
-        ``success``."""
+        ``projected`` (rings, labels) and, to replace the engine's, ``kinds``
+        ({kind: label})."""
         raise NotImplementedError
+
+    @classmethod
+    def configure(cls, config: Any) -> Any:
+        """Apply the command line's options of this experiment (none by default)."""
+        return config
+
+    @classmethod
+    def start(cls, out: str, config: Any = None, *, progress: bool = True,
+              workers: int | None = None) -> dict:
+        """Run (or resume) the whole experiment into directory ``out`` (``config``: the
+        default configuration if None); returns the summary. ``workers``: threads for
+        independent pieces (shaping branches, margins, candidates, trials; ``None``: one
+        per core); the result does not depend on it."""
+        return cls(out, cls.config_class() if config is None else config, progress,
+                   workers).run()
 
     def summary(self, res: Result) -> dict:
         """The spec's keys of ``summary.json`` (the engine adds the common ones)."""
@@ -396,8 +440,8 @@ class Experiment(rundir.RunDir):
         ring trained nearest that incline). Each estimate is cached in
         ``measurements/mfpt/``."""
         cfg = getattr(self.config, "mfpt", None)
-        models = self.mfpt_terrains()
-        if cfg is None or cfg.stride_budget <= 0 or not models:
+        models = {} if cfg is None or cfg.stride_budget <= 0 else self.mfpt_terrains()
+        if not models:
             return None
         base, alias = self.baseline(), self.baseline_alias(singles)
         if cfg.rings == "chosen":
@@ -477,9 +521,14 @@ class Experiment(rundir.RunDir):
             walk = walking.walk(self.walker, comp.policy, comp.params, comp.x0,
                                 terrain_mod.load(self.path("rough_terrain.json")),
                                 dt=self.config.dt, name="composite")
-        text = self.figure_texts(res, walk)
-        rings, labels = text["projected"]
         trials = res.trials
+        text = {"kinds": {kind: kind for kind in self.trial_kinds},
+                "success": f"{self.title}: success over {trials['terrains']['n']} random "
+                           "rough terrains"} | self.figure_texts(res, walk)
+        entries = [{"label": self.margin_label(m), "incline": m["incline"],
+                    "lower": m["margins"]["lower"], "upper": m["margins"]["upper"]}
+                   for m in res.measured]
+        rings, labels = text["projected"]
         names = list(trials["stats"])
         kinds = {label: trials["stats" if i == 0 else f"{kind}_stats"]
                  for i, (kind, label) in enumerate(text["kinds"].items())}
@@ -487,7 +536,7 @@ class Experiment(rundir.RunDir):
             figures.walk_overlay(walk, self.path(self.showcase_figure),
                                  every=self.showcase_every, title=text["showcase"]),
             animate.walk_gif(walk, self.path("rough_terrain.gif"), **self.gif_options),
-            figures.margins_plot(text["margin_entries"], self.path("fig4_margins.png"),
+            figures.margins_plot(entries, self.path("fig4_margins.png"),
                                  **text["margins"]),
             figures.manifold_projections(rings, list(self.projections),
                                          self.path("fig5_manifolds.png"), labels),

@@ -24,7 +24,6 @@ from typing import ClassVar
 
 import numpy as np
 
-from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
 from manifold_control.control import hzd
 from manifold_control.control import ring as ring_mod
@@ -128,8 +127,7 @@ ANCHOR = "anchor"
 class RabbitExperiment(engine.Experiment):
     """The RABBIT spec of :class:`~manifold_control.experiments.engine.Experiment`."""
 
-    walker_name = "rabbit"
-    title = "RABBIT"  #: in the figures' titles
+    walker_name, title, config_class = "rabbit", "RABBIT", RabbitConfig
     showcase_figure, showcase_every = "fig3_rough_terrain.png", 0.2
     gif_options = {"speedup": 2.0}
     projections = ((0, 5, "torso-stance thigh: q31 vs dq31"),
@@ -179,12 +177,6 @@ class RabbitExperiment(engine.Experiment):
                                      eta_fraction=cfg.eta_fraction,
                                      method=cfg.gradient_method, on_previous_incline=True,
                                      probe_step=cfg.probe_step)
-
-    def margin_options(self, incline):
-        cfg = self.config
-        return {"span": cfg.margin_span, "step": cfg.margin_step,
-                "refine_rounds": cfg.margin_refine_rounds,
-                "refine_points": cfg.margin_refine_points}
 
     def jobs(self, rings, extra):
         """HZD (its gait's numbers are the shipped gait file's), every iteration, the
@@ -237,33 +229,25 @@ class RabbitExperiment(engine.Experiment):
         return {"n": t.terrains, "first_seed": t.first_seed, "low": t.low, "high": t.high,
                 "step": t.step}
 
-    def mfpt_terrains(self):
-        cfg, t = self.config, self.config.trials
-        return {"iid": st.IidSlopes(cfg.start_incline, cfg.mfpt_std, seed=cfg.mfpt.seed),
-                "walk": st.InclineWalk(t.low, t.high, t.step, (t.min_length, t.max_length),
-                                       seed=cfg.mfpt.seed)}
+    def trial_range(self):
+        return self.config.trials.low, self.config.trials.high
 
-    def mfpt_sigma_mean(self):
-        return self.config.start_incline
+    def margin_label(self, measured):
+        return {"hzd": "HZD", "anchor": "anchor"}.get(measured["controller"],
+                                                      str(measured["iteration"]))
 
     def figure_texts(self, res, walk):
         t = self.config.trials
         rings = res.rings
         picks = sorted({0, len(rings) // 3, 2 * len(rings) // 3, len(rings) - 1})
-        labels = {"hzd": "HZD", "anchor": "anchor"}
         return {
             "showcase": f"{self.title}, composite of {len(res.composite.rings)} rings on rough "
                         f"terrain ({t.low:+.2f} to {t.high:+.2f} rad), blind: {walk.outcome}",
-            "margin_entries": [{"label": labels.get(m["controller"], str(m["iteration"])),
-                                "incline": m["incline"], "lower": m["margins"]["lower"],
-                                "upper": m["margins"]["upper"]} for m in res.measured],
             "margins": {"title": f"{self.title}: 10 s stability margins per iteration",
                         "xlabel": "iteration (HZD = the original controller"
                                   + ("; anchor = HZD's ring on the lowest incline)"
                                      if res.extra_rings else ")")},
-            "projected": ([rings[k][1] for k in picks], [f"iteration {k}" for k in picks]),
-            "kinds": {"random": "random"},
-            "success": f"{self.title}: success over {t.terrains} random rough terrains"}
+            "projected": ([rings[k][1] for k in picks], [f"iteration {k}" for k in picks])}
 
     def summary(self, res):
         hzd_m, n = res.measured[0], len(res.rings)
@@ -312,29 +296,17 @@ class RabbitExperiment(engine.Experiment):
                           "margins": res.composite_measure["margins"],
                           "multipliers": res.composite_measure.get("multipliers")}}
 
+    @classmethod
+    def configure(cls, config: RabbitConfig, *, eta_fraction: float | None = None,
+                  u_max: float | None = None, effort_form: str | None = None,
+                  anchor: bool = False) -> RabbitConfig:
+        """The command line's RABBIT options (``None``/``False``: the configuration's)."""
+        changes = {k: v for k, v in (("eta_fraction", eta_fraction), ("u_max", u_max),
+                                     ("effort_form", effort_form)) if v is not None}
+        if anchor:
+            changes["anchor_incline"] = config.trials.low
+        return dataclasses.replace(config, **changes)
+
 
 EXPERIMENT = RabbitExperiment
-
-
-def run(out: str, config: RabbitConfig = RabbitConfig(), *, progress: bool = True,
-        workers: int | None = None) -> dict:
-    """Run (or resume) the whole RABBIT experiment into ``out``; returns the summary.
-
-    ``workers``: threads for independent pieces (margins, candidates, trials; ``None``:
-    one per core); the result does not depend on it.
-    """
-    return RabbitExperiment(out, config, progress, workers).run()
-
-
-CONFIG = RabbitConfig
-
-
-def configure(config: RabbitConfig, *, eta_fraction: float | None = None,
-              u_max: float | None = None, effort_form: str | None = None,
-              anchor: bool = False) -> RabbitConfig:
-    """The command line's RABBIT options (``None``/``False``: the configuration's)."""
-    changes = {k: v for k, v in (("eta_fraction", eta_fraction), ("u_max", u_max),
-                                 ("effort_form", effort_form)) if v is not None}
-    if anchor:
-        changes["anchor_incline"] = config.trials.low
-    return dataclasses.replace(config, **changes)
+run = RabbitExperiment.start

@@ -3,11 +3,12 @@
 The walkers' registry is :mod:`manifold_control.walkers`. The command line reads its
 choices from these tables, so a new walker, controller or experiment is one entry here.
 
-* An **experiment** is a module with ``run(out, config, *, progress, workers)``, its
-  engine class ``EXPERIMENT`` (whose ``trial_terrains(config)`` the RL baseline walks), a
-  configuration class ``CONFIG`` (a frozen dataclass with a ``quick()`` variant) and
-  ``configure(config, **options)``, which applies the command line's experiment options
-  (and refuses the ones that do not apply).
+* An **experiment** is a module whose ``EXPERIMENT`` is its spec, a subclass of
+  :class:`~manifold_control.experiments.engine.Experiment`: ``start(out, config, *,
+  progress, workers)`` runs it, ``config_class`` is its configuration (a frozen dataclass
+  with a ``quick()`` variant), ``configure(config, **options)`` applies the command
+  line's experiment options (the ones it does not take are refused) and
+  ``trial_terrains(config)`` gives the terrains the RL baseline walks too.
 * A **built-in controller** is a name (``passive``, ``hzd``) with a loader per walker that
   returns ``(walker, policy, params, start state)``, and the incline it was made for.
 """
@@ -51,8 +52,9 @@ def build_config(name: str, *, quick: bool = False, seed: int = 0,
     """The configuration of experiment ``name``: its default (or ``quick()``) one with
     ``seed`` and the experiment ``options`` (keys of :data:`EXPERIMENT_OPTIONS`; one that
     does not apply to this experiment raises :class:`InputError`)."""
-    spec = experiment(name)
-    config = dataclasses.replace(spec.CONFIG.quick() if quick else spec.CONFIG(), seed=seed)
+    spec = experiment(name).EXPERIMENT
+    config = dataclasses.replace(spec.config_class.quick() if quick else spec.config_class(),
+                                 seed=seed)
     given = {k: v for k, v in (options or {}).items() if v}
     accepted = inspect.signature(spec.configure).parameters
     for key in given:

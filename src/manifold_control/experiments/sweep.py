@@ -114,8 +114,8 @@ def run_seed(task: SeedTask) -> int:
     if task.cache and not os.environ.get("MANIFOLD_CONTROL_JAX_CACHE"):
         _jax.use_compile_cache(os.path.join(task.cache, machine.fingerprint()), 0.1)
     spec = registry.experiment(task.experiment)
-    spec.run(seed_dir(task.out, task.seed), task.config(), progress=False,
-             workers=task.threads)
+    spec.EXPERIMENT.start(seed_dir(task.out, task.seed), task.config(), progress=False,
+                          workers=task.threads)
     return task.seed
 
 

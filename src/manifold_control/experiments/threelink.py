@@ -72,8 +72,7 @@ class ThreeLinkConfig(rabbit.RabbitConfig):
 class ThreeLinkExperiment(rabbit.RabbitExperiment):
     """The three-link spec: RABBIT's, with a second (downhill) shaping branch."""
 
-    walker_name = "threelink"
-    title = "three-link biped"
+    walker_name, title, config_class = "threelink", "three-link biped", ThreeLinkConfig
     projections = ((0, 3, "stance hip: q_st vs dq_st"), (2, 5, "torso: q_torso vs dq_torso"))
 
     def branches(self):
@@ -83,8 +82,7 @@ class ThreeLinkExperiment(rabbit.RabbitExperiment):
                 engine.Branch("down", 2, cfg.down_step, cfg.down_iterations, "shaping down",
                               retries=0, meta={"branch": "down"})]
 
-    def ring_name(self, branch, k):
-        return "ring_start" if k == 0 else f"ring_{branch.name}_{k:02d}"
+    ring_name = engine.Experiment.ring_name
 
     def summary(self, res):
         out = super().summary(res)
@@ -92,14 +90,5 @@ class ThreeLinkExperiment(rabbit.RabbitExperiment):
         return out | {"branches_stopped": res.stopped}
 
 
-CONFIG = ThreeLinkConfig
-configure = rabbit.configure  #: the same command-line options as RABBIT's
-
-
 EXPERIMENT = ThreeLinkExperiment
-
-
-def run(out: str, config: ThreeLinkConfig = ThreeLinkConfig(), *, progress: bool = True,
-        workers: int | None = None) -> dict:
-    """Run (or resume) the whole three-link experiment into ``out``; returns the summary."""
-    return ThreeLinkExperiment(out, config, progress, workers).run()
+run = ThreeLinkExperiment.start
