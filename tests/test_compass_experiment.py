@@ -255,3 +255,20 @@ def test_quick_run_reproduces_the_reference_summary(quick_run):
 
     _, summary = quick_run
     assert differences(without_added(summary), reference("compass")) == []
+
+
+def test_a_composite_starts_a_slope_from_its_ring_made_for_it(quick_run):
+    """The composite file carries each ring's start state; ``start_near`` picks the ring
+    trained nearest an incline (what the MFPT phase and ``mfpt`` start from)."""
+    from manifold_control.control import files
+    from manifold_control.experiments import walking
+
+    out, summary = quick_run
+    path = os.path.join(out, "composite.npz")
+    for ring in summary["rings"]:
+        x0, name = walking.start_near(path, ring["incline"] + 1e-4)
+        assert name == ring["name"]
+        stored = files.load_controller(os.path.join(out, "rings", f"{name}.npz"))
+        np.testing.assert_array_equal(x0, stored.metadata["info"]["start_state"])
+    assert walking.start_near(os.path.join(out, "rings", "ring_start.npz"), -0.05) is None
+    assert walking.start_near("passive", -0.05) is None

@@ -233,13 +233,15 @@ def test_gain_jacobian_matches_differences_and_autodiff():
 
 def test_derivatives_primal_and_gradient_agree_with_action():
     """The derivative rule (custom_jvp) differentiates eq. 3 in another written form:
-    its primal output is eq. 3, and its reverse-mode gradient in every parameter matches
-    central differences of :func:`action` itself."""
+    its primal output is :func:`action`'s bit for bit, and its reverse-mode gradient in
+    every parameter matches central differences of :func:`action` itself."""
     p, _ = ring_params(m=2)
     rng = np.random.default_rng(3)
     for x in near_states(p, 3):
         value, pullback = jax.vjp(mf.action, p, jnp.asarray(x))
-        assert rel_err(value, _act(p, x)) < 1e-11
+        np.testing.assert_array_equal(value, mf.action(p, jnp.asarray(x)))
+        primal, _ = jax.jvp(mf.action, (p, jnp.asarray(x)), (p, jnp.ones_like(x)))
+        np.testing.assert_array_equal(primal, mf.action(p, jnp.asarray(x)))
         cot = jnp.array([1.0, -0.5])
         g_params, g_x = pullback(cot)
         for name in ("centers", "gains", "scale", "sigma"):

@@ -359,12 +359,16 @@ def cmd_mfpt(args: argparse.Namespace) -> None:
                                0.0 if args.hi is None else args.hi, args.delta,
                                seed=args.seed)
     model.validate()
+    near = walking.start_near(args.controller, mfpt.start_incline(model))
+    if near is not None:
+        x0 = near[0]
     strides = mfpt.Strides(walker, policy, params, dt=args.dt)
     kwargs = (dict(bins=args.bins, spacing=args.spacing, max_cells=args.max_cells)
               if args.method == "mesh" else
               dict(walks=args.walks, step_cap=args.step_cap, time_budget=args.time_budget,
                    stride_budget=args.stride_budget))
     data = {"controller": args.controller, "model": walker.name, "terrain": model.to_json(),
+            **({"started_from_ring": near[1]} if near is not None else {}),
             **mfpt.estimate(strides, x0, model, method=args.method, progress=not args.quiet,
                             **kwargs)}
     if args.convergence and args.method == "mesh":

@@ -323,7 +323,8 @@ def compose(controllers: list[ControllerFile], *, sigma: float | None = None) ->
 
     Eqs. 1-3 make no assumption about the continuity of the centers, so the composite is
     used like any manifold controller. Rings are renumbered 0, 1, ... in the order given
-    (each keeps its metadata, plus ``source_index`` and ``source_ring_id``).
+    (each keeps its metadata, plus ``source_index``, ``source_ring_id`` and, from a ring
+    file, its ``start_state``).
 
     Args:
         controllers: ring or composite controllers of one walker, with the same scale
@@ -358,10 +359,13 @@ def compose(controllers: list[ControllerFile], *, sigma: float | None = None) ->
     rings, ring_ids = [], []
     for index, c in enumerate(controllers):
         renumber = {}
+        # a ring file's start state is its ring's (a composite's rings carry their own)
+        start = c.metadata["info"].get("start_state") if c.kind == "ring" else None
         for ring in c.rings:
             renumber[ring["ring_id"]] = len(rings)
             rings.append(
                 {
+                    **({"start_state": start} if start is not None else {}),
                     **ring,
                     "ring_id": len(rings),
                     "source_index": index,

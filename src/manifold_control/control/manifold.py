@@ -286,9 +286,10 @@ def action(params: ManifoldParams, x: Array) -> Array:
 
     Derivatives (``custom_jvp``; forward and reverse, in ``x`` and ``params``) are those
     of the same eq. 3 written with offsets to every center (``mu_i`` from ``M (x - c_i)``,
-    log-weights relative to the largest): reverse mode through that form is 15-20%
+    log-weights relative to the largest): reverse mode through that form is about 25%
     cheaper than through the matrix products (the RABBIT gradient, ``docs/benchmarks.md``).
-    The primal output of a derivative is that form's, within ~5e-12 relative of this one.
+    The primal output of a derivative is this function's, bit for bit, so a computation
+    does not change its values by being differentiated.
 
     Args:
         params: the controller.
@@ -319,7 +320,8 @@ def _action_by_centers(params: ManifoldParams, x: Array) -> Array:
 
 @action.defjvp
 def _action_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
-    return jax.jvp(_action_by_centers, primals, tangents)
+    _, tangent = jax.jvp(_action_by_centers, primals, tangents)
+    return action(*primals), tangent
 
 
 def action_gain_jacobian(params: ManifoldParams, x: Array) -> Array:

@@ -189,6 +189,25 @@ def controller_incline(name: str, model: str | None = None) -> float:
     return float(value)
 
 
+def start_near(name: str, incline: float) -> tuple[np.ndarray, str] | None:
+    """For a composite file: the start state of its ring trained nearest ``incline``, and
+    that ring's name (the rule of the experiments' MFPT phase: a composite's walk on a
+    slope starts from the cycle of its ring made for that slope, not from the flat run-up
+    its file starts on); ``None`` for other controllers and for composites whose rings
+    carry no start state (files written before they did)."""
+    from manifold_control.control import files
+    from manifold_control.experiments import registry
+
+    if name in registry.BUILTINS:
+        return None
+    stored = files.load_controller(name)
+    rings = [r for r in stored.rings if isinstance(r.get("start_state"), list)]
+    if stored.kind != "composite" or len(rings) != len(stored.rings):
+        return None
+    ring = min(rings, key=lambda r: abs(float(r["incline"]) - incline))
+    return np.asarray(ring["start_state"], dtype=float), str(ring.get("name", ring["ring_id"]))
+
+
 def walk_named(name: str, terrain_path: str, *, seconds: float | None = None,
                model: str | None = None, record: bool = True,
                progress: bool = False) -> WalkResult:
