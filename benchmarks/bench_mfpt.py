@@ -47,15 +47,20 @@ def main() -> None:
     ap.add_argument("--dt", type=float, default=simulate.SimOptions().dt)
     ap.add_argument("--max-cells", type=int, default=20_000)
     ap.add_argument("--serial", type=int, default=300, help="strides of the serial loop")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="rows per compiled stride call (default: mfpt.default_chunk)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
     walker, policy, params, x0 = walking.load_named_controller(args.controller)
     mean = walking.controller_incline(args.controller) if args.mean is None else args.mean
     model = st.IidSlopes(mean, args.std)
-    strides = mfpt.Strides(walker, policy, params, dt=args.dt)
+    near = walking.start_near(args.controller, mean)  # a composite: its ring for the slope
+    if near is not None:
+        x0 = near[0]
+    strides = mfpt.Strides(walker, policy, params, dt=args.dt, chunk=args.chunk)
     t = time.perf_counter()
-    x = mfpt.settle(strides, x0, mean)  # compiles the batched stride
+    x, settled = mfpt.settled(strides, x0, mean)  # compiles the single stride
     compile_s = time.perf_counter() - t
     msh = mfpt.mesh(strides, x, model, bins=args.bins, spacing=args.spacing,
                     max_cells=args.max_cells)
@@ -87,6 +92,7 @@ def main() -> None:
            "batched_strides_per_s": batched, "serial_strides_per_s": serial,
            "speedup": batched / serial, "batch_chunk": strides.chunk,
            "compile_s": compile_s, "mfpt": msh.mfpt, "mfpt_start": msh.mfpt_start,
+           "settled": settled, "started_from_ring": near[1] if near is not None else None,
            "cpus": os.cpu_count(), "machine": platform.machine(),
            "load_average": os.getloadavg()[0]}
     print(f"mesh of {args.controller} (iid slopes N({mean}, {args.std}^2), {args.bins} bins, "

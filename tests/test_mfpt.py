@@ -191,7 +191,7 @@ def passive(compass):
 def test_strides_on_threads_equal_one_thread(passive):
     strides, x0 = passive
     rng = np.random.default_rng(0)
-    x = x0 + 1e-2 * rng.standard_normal((strides.chunk + 30, x0.size))
+    x = x0 + 1e-2 * rng.standard_normal((4 * strides.chunk + 30, x0.size))  # several pieces
     ground = st.slope_ground(rng.uniform(-0.3, 0.1, x.shape[0]))  # some strides fail
     many = dataclasses.replace(strides, threads=2)(x, ground)
     one = dataclasses.replace(strides, threads=1)(x, ground)
@@ -265,3 +265,19 @@ def test_mfpt_figure_from_a_sweep(tmp_path):
         "composite": [{"mfpt": None}, {"mfpt": 30.0}, {"mfpt": 6.0}]}}
     path = viz_mfpt.mfpt_vs_sigma(sweep, str(tmp_path / "mfpt.png"))
     assert (tmp_path / "mfpt.png").stat().st_size > 1000 and path.endswith("mfpt.png")
+
+
+def test_the_default_chunk_follows_the_controller_size():
+    """Costly strides (large manifold controllers) go in small pieces; an explicit chunk
+    is kept."""
+    from manifold_control.control import manifold
+    from manifold_control.walkers.compass_gait import CompassGait
+
+    def ring(n_pe):
+        return manifold.make_params(np.zeros((n_pe, 4)), np.zeros((n_pe, 5, 1)), np.ones(4), 1.0)
+
+    walker = CompassGait()
+    assert mfpt.Strides(walker, simulate.ZeroPolicy(1), None).chunk == mfpt.CHUNK
+    assert mfpt.Strides(walker, manifold.action, ring(75)).chunk == mfpt.CHUNK
+    assert mfpt.Strides(walker, manifold.action, ring(1650)).chunk == mfpt.SMALL_CHUNK
+    assert mfpt.Strides(walker, manifold.action, ring(1650), chunk=100).chunk == 100

@@ -70,15 +70,22 @@ class Strides:
     (the last one padded) so that every call reuses one compiled program (a single row,
     as in :func:`settle`, runs alone in a program of its own), and the pieces
     run on ``threads`` threads at once (default: one per CPU core; a compiled call runs
-    without Python's lock, so the pieces of one batch use every core)."""
+    without Python's lock, so the pieces of one batch use every core).
+
+    ``chunk`` ``None`` picks :func:`default_chunk`: a piece runs until its slowest stride
+    ends, so costly strides go in small pieces."""
 
     walker: base.Walker
     policy: simulate.Policy
     params: Any
     dt: float = simulate.SimOptions().dt
     seconds: float = STRIDE_SECONDS
-    chunk: int = 256
+    chunk: int | None = None
     threads: int = field(default_factory=lambda: os.cpu_count() or 1)
+
+    def __post_init__(self) -> None:
+        if self.chunk is None:
+            object.__setattr__(self, "chunk", default_chunk(self.params))
 
     @property
     def options(self) -> simulate.SimOptions:
@@ -115,6 +122,27 @@ class Strides:
             out = [self._piece(x[c], xs[c], ys[c]) for c in cuts]
         cols = [np.concatenate(c) for c in zip(*out, strict=True)]
         return StrideBatch(*cols)
+
+
+#: a manifold controller at least this large (PEs x (n + 1) x m gains) strides in
+#: pieces of :data:`SMALL_CHUNK` rows, any other controller in :data:`CHUNK`
+LARGE_CONTROLLER = 4000
+CHUNK, SMALL_CHUNK = 64, 16
+
+
+def default_chunk(params: Any) -> int:
+    """Rows per compiled stride call for a controller's parameters.
+
+    A piece of a batch runs until its slowest stride ends (a lane that ends early idles),
+    and its intermediates grow with rows x PEs; small pieces waste less but pay the call
+    overhead more often. Measured on mesh rounds (two threads, 10 ms steps): the passive
+    compass gait and a 75-PE ring are fastest at 64 rows (4,650 and 4,810 strides/s;
+    4,630 and 4,260 at 256), the 1,650-PE compass composite at 16 (439 strides/s, against
+    311 at 64 and 176 at 256); see ``docs/mfpt.md``.
+    """
+    gains = getattr(params, "gains", None)
+    large = gains is not None and np.size(gains) >= LARGE_CONTROLLER
+    return SMALL_CHUNK if large else CHUNK
 
 
 def settle(strides: Strides, x0: Any, incline: float, count: int = 30) -> np.ndarray:
