@@ -10,7 +10,7 @@ import sys
 import pytest
 
 from manifold_control.control import files
-from manifold_control.experiments import rabbit
+from manifold_control.experiments import engine, rabbit
 
 
 @pytest.fixture(scope="module")
@@ -35,7 +35,7 @@ def test_quick_run_writes_every_file(quick_run):
     cfg = rabbit.RabbitConfig.quick()
     measured = [json.load(open(os.path.join(out, "measurements", f"iter_0{k}.json")))
                 for k in range(3)]
-    chosen = rabbit.choose_composite(measured, cfg.trials.low, cfg.trials.high, 2)
+    chosen = engine.choose_composite(measured, cfg.trials.low, cfg.trials.high, 2)
     assert comp.kind == "composite" and len(comp.rings) == 2
     assert summary["composite"]["rings"] == chosen
     assert comp.params.centers.shape == (2 * 40, 10)
@@ -143,10 +143,10 @@ def test_composite_choice_covers_the_terrain_range():
                 m("iter_02", 2, 0.0, 0.1), m("iter_03", 3, 0.05, 0.2),
                 m("iter_04", 4, None, None)]
     # [-0.05, 0.15]: iter_00 + iter_03 leave (0, 0.05) open; iter_01 or iter_02 fills it
-    assert rabbit.choose_composite(measured, -0.05, 0.15, 2) == ["iter_01", "iter_03"]
-    assert rabbit.choose_composite(measured, -0.05, 0.15, 3) == ["iter_00", "iter_02",
+    assert engine.choose_composite(measured, -0.05, 0.15, 2) == ["iter_01", "iter_03"]
+    assert engine.choose_composite(measured, -0.05, 0.15, 3) == ["iter_00", "iter_02",
                                                                    "iter_03"]
-    assert rabbit.choose_composite([measured[-1]], -0.05, 0.15, 3) == []
+    assert engine.choose_composite([measured[-1]], -0.05, 0.15, 3) == []
 
 
 def test_reproduce_rabbit_refuses_a_directory_of_another_run(quick_run):

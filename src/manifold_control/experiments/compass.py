@@ -21,14 +21,10 @@ their measured effects are in the documentation (``docs/compass.md``).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
-import numpy as np
-
 from manifold_control import simulate
-from manifold_control import terrain as terrain_mod
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import engine
 from manifold_control.learning import random_search, rewards
@@ -36,25 +32,22 @@ from manifold_control.walkers.compass_gait import CompassGait
 
 
 @dataclass(frozen=True)
-class TrialConfig:
-    """Rough-terrain trials: tiles of random length whose inclines are ``step`` apart.
+class TrialConfig(engine.RoughTrials):
+    """Rough-terrain trials: round trips 0 -> ``extreme`` -> 0 (the showcase and the main
+    statistics) and, with ``descents``, the descents 0 -> ``extreme`` of the same seeds,
+    the last incline continuing (the paper's words: "the incline was gradually changed
+    from 0 to 0.15"; tile for tile the first half of the round trip)."""
 
-    Two kinds of terrain, with the same seeds (a descent is the first half of the round
-    trip of its seed, tile for tile):
-
-    * round trips, a sweep 0 -> ``extreme`` -> 0 (the showcase and the main statistics);
-    * descents, 0 -> ``extreme``, the last incline continuing (the paper's words: "the
-      incline was gradually changed from 0 to 0.15"), when ``descents`` is set.
-    """
+    INFO = ("extreme",)
 
     terrains: int = 50
     first_seed: int = 1000
-    showcase_seed: int = 0
     extreme: float = -0.15
-    step: float = 0.01
-    min_length: float = 0.4
-    max_length: float = 1.2
     descents: bool = True
+
+    def waypoints(self):
+        out = {"round_trip": (self.extreme, 0.0), "descent": (self.extreme,)}
+        return out if self.descents else {"round_trip": out["round_trip"]}
 
 
 @dataclass(frozen=True)
@@ -109,19 +102,17 @@ class CompassExperiment(engine.Experiment):
     showcase_figure, showcase_every = "fig2_rough_terrain.png", 0.25
     gif_options = {"fps": 10, "speedup": 3.0}
     projections = ((0, 2, "stance leg: θ_st vs dθ_st"), (1, 3, "swing leg: θ_sw vs dθ_sw"))
-    trial_kinds = ("round_trip", "descent")
+    initial_meta = {"branch": "start"}
+    options = {"batch": "search.batch"}  #: candidates per search round
 
-    def __init__(self, out: str, config: CompassConfig, progress: bool = True,
-                 workers: int | None = None):
-        super().__init__(out, config, progress, workers)
-        self.reward = rewards.ProgressReward(config.effort_weight)
+    @staticmethod
+    def reward_of(config):
+        return rewards.ProgressReward(config.effort_weight)
 
-    def initial_rings(self):
-        cfg = self.config
-        return ("ring_start", self.cached_ring("ring_start", lambda: ring_mod.build_ring(
-            self.walker, simulate.ZeroPolicy(1), None, self.walker.default_state(),
-            incline=cfg.start_incline, options=cfg.ring, seed=cfg.seed),
-            branch="start")), []
+    def initial_controller(self):
+        """The zero policy: the passive walker."""
+        return engine.Controller("passive", simulate.ZeroPolicy(1), None,
+                                 self.walker.default_state())
 
     def branches(self):
         cfg = self.config
@@ -140,40 +131,6 @@ class CompassExperiment(engine.Experiment):
         nearest = min(by_name.values(), key=lambda ring: abs(ring.incline - incline))
         return engine.Job(engine.Controller("composite", comp.policy, comp.params,
                                             nearest.start_state), incline, {"iteration": 0})
-
-    def baseline(self):
-        start = self.load_ring("ring_start")
-        return engine.Controller("passive", simulate.ZeroPolicy(1), None, start.start_state)
-
-    def baseline_alias(self, singles):
-        # the initial ring's gains are all zero: it is the zero policy exactly, so the
-        # passive walker's walks are its walks (and cost no second compilation)
-        name, ring = singles[0]
-        return None if np.any(np.asarray(ring.params.gains)) else name
-
-    def showcase(self):
-        t = self.config.trials
-        return terrain_mod.rough(t.showcase_seed, extreme=t.extreme, step=t.step,
-                                 length_range=(t.min_length, t.max_length))
-
-    @classmethod
-    def trial_terrains(cls, config):
-        """Round trips 0 -> extreme -> 0 and (``descents``) the descents 0 -> extreme of
-        the same seeds."""
-        t = config.trials
-        kinds = cls.trial_kinds if t.descents else cls.trial_kinds[:1]
-        return {kind: [terrain_mod.rough(t.first_seed + i, extreme=t.extreme, step=t.step,
-                                         length_range=(t.min_length, t.max_length),
-                                         waypoints=(t.extreme,) if kind == "descent" else None)
-                       for i in range(t.terrains)] for kind in kinds}
-
-    def terrains_info(self):
-        t = self.config.trials
-        return {"n": t.terrains, "first_seed": t.first_seed, "extreme": t.extreme,
-                "step": t.step}
-
-    def trial_range(self):
-        return self.config.trials.extreme, 0.0
 
     def figure_texts(self, res, walk):
         ext = self.config.trials.extreme
@@ -198,20 +155,9 @@ class CompassExperiment(engine.Experiment):
             "covers_paper_range": bool(coverage and coverage[0] <= -0.14
                                        and coverage[1] >= 0.0025),
             "passive_margins": res.measured[0]["margins"],
-            "composite": {"n_pe": int(res.composite.params.centers.shape[0]),
-                          "rings": len(res.rings),
-                          "margins": res.composite_measure["margins"],
-                          "multipliers": res.composite_measure.get("multipliers")},
+            "composite": engine.composite_summary(res) | {"rings": len(res.rings)},
             "rough_terrain_descent_stats": res.trials.get("descent_stats"),
             "branches_stopped": res.stopped}
-
-    @classmethod
-    def configure(cls, config: CompassConfig, *, batch: int | None = None) -> CompassConfig:
-        """The command line's compass options: ``--batch``, candidates per search round."""
-        if batch:
-            config = dataclasses.replace(config, search=dataclasses.replace(config.search,
-                                                                            batch=batch))
-        return config
 
 
 EXPERIMENT = CompassExperiment

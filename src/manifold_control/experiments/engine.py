@@ -27,6 +27,8 @@ and read back on the next run, so an interrupted run resumes where it stopped.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import itertools
 import math
 import os
@@ -36,7 +38,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from manifold_control import machine, profiling, walkers
+from manifold_control import machine, profiling, simulate, walkers
 from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
 from manifold_control.analysis import mfpt as mfpt_mod
@@ -48,6 +50,8 @@ from manifold_control.experiments import rundir, walking
 from manifold_control.learning import shaping
 
 Named = tuple[str, ring_mod.Ring]
+#: the name of the anchor ring (:meth:`Experiment.initial_rings`)
+ANCHOR = "anchor"
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,45 @@ class MfptConfig:
             raise InputError(f"mfpt.rings must be 'all' or 'chosen', got {self.rings!r}")
 
 
+@dataclass(frozen=True)
+class RoughTrials:
+    """The trials' terrains: the paper's rough terrain (:func:`manifold_control.terrain.rough`),
+    ``terrains`` of each kind seeded from ``first_seed``, tiles ``min_length`` to
+    ``max_length`` long whose inclines are ``step`` apart; a spec's trial configuration
+    subclasses it and names the inclines each kind visits from 0 (:meth:`waypoints`)."""
+
+    terrains: int = 30
+    first_seed: int = 0
+    showcase_seed: int = 0
+    step: float = 0.01
+    min_length: float = 0.4
+    max_length: float = 1.2
+    #: fields that ``trials.json``'s ``terrains`` records besides ``n``, ``first_seed``, ``step``
+    INFO: ClassVar[tuple[str, ...]] = ()
+
+    def waypoints(self) -> dict[str, tuple[float, ...]]:
+        """``{kind: inclines visited in turn from 0}``; the first kind is the showcase's and
+        ``trials.json``'s ``stats``, the others' statistics are ``KIND_stats``."""
+        raise NotImplementedError
+
+    def terrain(self, seed: int, kind: str | None = None) -> terrain_mod.TileTerrain:
+        """The terrain of ``seed`` and ``kind`` (``None``: the first kind)."""
+        path = self.waypoints()[kind or next(iter(self.waypoints()))]
+        return terrain_mod.rough(seed, start=0.0, extreme=path[0], step=self.step,
+                                 # out and back is rough's default path (no waypoints recorded)
+                                 waypoints=None if path == (path[0], 0.0) else path,
+                                 length_range=(self.min_length, self.max_length))
+
+    def range(self) -> tuple[float, float]:
+        """The lowest and highest incline of the terrains."""
+        levels = [0.0, *itertools.chain(*self.waypoints().values())]
+        return min(levels), max(levels)
+
+    def info(self) -> dict:
+        return {"n": self.terrains, "first_seed": self.first_seed, "step": self.step,
+                **{k: getattr(self, k) for k in self.INFO}}
+
+
 @dataclass
 class Result:
     """Everything a run found; :meth:`Experiment.summary` turns it into ``summary.json``."""
@@ -141,18 +184,60 @@ class Experiment(rundir.RunDir):
     gif_options: ClassVar[dict] = {}
     #: Fig. 5: (state index, state index, panel title) of the manifold projections
     projections: ClassVar[tuple[tuple[int, int, str], ...]] = ()
-    #: the first kind of trial terrain is ``trials.json``'s ``stats``; others ``KIND_stats``
-    trial_kinds: ClassVar[tuple[str, ...]] = ("random",)
+    #: written with the initial ring (``rings/NAME.json``)
+    initial_meta: ClassVar[dict] = {}
+    #: the command line's options of this experiment, ``{option: configuration field}``
+    #: (dotted for a nested field; see :meth:`configure`)
+    options: ClassVar[dict[str, str]] = {}
 
     def __init__(self, out: str, config: Any, progress: bool = True,
                  workers: int | None = None):
+        # the reward first: a bad setting is refused before anything is written
+        self.reward = self.reward_of(config)
         super().__init__(out, config, self.walker_name, progress, workers)
         self.walker = walkers.get(self.walker_name)
 
     # --- hooks a spec fills in --------------------------------------------------------
-    def initial_rings(self) -> tuple[Named, list[Named]]:
-        """The initial ring and any extra rings (not shaped; walked and measured)."""
+    def initial_controller(self) -> Controller:
+        """The controller the initial ring is fitted to (the zero policy, HZD, ...)."""
         raise NotImplementedError
+
+    @staticmethod
+    def reward_of(config: Any) -> Any:
+        """The reward the learner maximizes (built before the run directory is touched)."""
+        return None
+
+    @functools.cached_property
+    def initial(self) -> Controller:
+        return self.initial_controller()
+
+    def fit_ring(self, incline: float, **kwargs: Any) -> ring_mod.Ring:
+        """A ring fitted along the initial controller's cycle on ``incline`` (Sec. III-A);
+        ``kwargs`` override :func:`~manifold_control.control.ring.build_ring`'s (the
+        configuration's ``ring`` options by default)."""
+        c = self.initial
+        return ring_mod.build_ring(self.walker, c.policy, c.params, c.x0, incline=incline,
+                                   seed=self.config.seed,
+                                   **{"options": self.config.ring} | kwargs)
+
+    def initial_rings(self) -> tuple[Named, list[Named]]:
+        """The initial ring (on ``start_incline``) and the extra rings (walked and measured,
+        not shaped): where the configuration sets ``anchor_incline`` (beyond the paper),
+        the *anchor*, the initial controller's ring on that incline with the initial
+        ring's M, sigma and PE spacing (or ``anchor_pe`` PEs)."""
+        cfg = self.config
+        name = self.ring_name(self.branches()[0], 0)
+        start = self.cached_ring(name, lambda: self.fit_ring(cfg.start_incline),
+                                 **self.initial_meta)
+        if getattr(cfg, "anchor_incline", None) is None:
+            return (name, start), []
+        p = start.params
+        anchor = self.cached_ring(ANCHOR, lambda: self.fit_ring(
+            cfg.anchor_incline, scale=np.asarray(p.scale), sigma=float(p.sigma),
+            spacing=ring_mod.manifold_spacing(p) if cfg.anchor_pe is None else None,
+            options=(cfg.ring if cfg.anchor_pe is None
+                     else dataclasses.replace(cfg.ring, n_pe=cfg.anchor_pe))), role="anchor")
+        return (name, start), [(ANCHOR, anchor)]
 
     def branches(self) -> list[Branch]:
         raise NotImplementedError
@@ -177,17 +262,52 @@ class Experiment(rundir.RunDir):
         return ({"span": span, "step": cfg.margin_step, "refine_points": cfg.margin_refine_points}
                 | ({} if rounds is None else {"refine_rounds": rounds}))
 
+    def baseline_job(self) -> Job | None:
+        """The initial controller's measurement, first in :attr:`Result.measured` (None:
+        not measured)."""
+        return None
+
+    def job_keys(self, role: str) -> dict:
+        """Keys added to the measurement of a ring (``role`` ``ring``) or an extra ring
+        (``anchor``)."""
+        return {}
+
     def jobs(self, rings: list[Named], extra: list[Named]) -> list[Job]:
-        """Every measurement, in the order of :attr:`Result.measured` (by default: every
-        ring's, with its iteration)."""
-        return [Job(Controller.of_ring(name, ring), ring.incline, {"iteration": ring.iteration})
-                for name, ring in rings + extra]
+        """Every measurement, in the order of :attr:`Result.measured`: the baseline's (if
+        any), every ring's with its iteration, the extra rings'."""
+        base = self.baseline_job()
+        return ([base] if base else []) + [
+            Job(Controller.of_ring(name, ring), ring.incline,
+                {"iteration": ring.iteration if role == "ring" else None} | self.job_keys(role))
+            for role, named in (("ring", rings), ("anchor", extra)) for name, ring in named]
 
     def choose(self, rings: list[Named], extra: list[Named], measured: list[dict]
                ) -> tuple[list[str], str, dict | None]:
-        """(names of the composite's rings, the rule in words, candidates' tests or None);
-        by default every ring, as in the paper's compass experiment."""
-        return [name for name, _ in rings + extra], "every ring (Sec. III-C.2)", None
+        """(names of the composite's rings, the rule in words, candidates' tests or None).
+
+        By default every ring, as in the paper's compass experiment; with a configuration's
+        ``composite_rings``, the rings whose margins together cover most of the trials'
+        incline range (:func:`choose_composite`); with an anchor, the anchor and the ring
+        whose composite with it crosses the most validation terrains
+        (:meth:`best_partner`; the trials' ``validation`` terrains from
+        ``validation_first_seed``, among the last ``partner_candidates`` rings)."""
+        cfg, t = self.config, self.config.trials
+        if extra:
+            n = cfg.partner_candidates
+            grounds = [t.terrain(t.validation_first_seed + i) for i in range(t.validation)]
+            partner, tested = self.best_partner(extra[0], rings if n is None else rings[-n:],
+                                                grounds, t.validation_first_seed)
+            return (sorted([ANCHOR, partner]),
+                    "the anchor (HZD on the terrain's lowest incline) and the iteration whose "
+                    "composite with it crosses the most validation terrains (ties: the later "
+                    "iteration)", tested)
+        size = getattr(cfg, "composite_rings", None)
+        if size is None:
+            return [name for name, _ in rings], "every ring (Sec. III-C.2)", None
+        first = 1 if self.baseline_job() else 0
+        return (choose_composite(measured[first:first + len(rings)], *self.trial_range(), size),
+                "the rings whose 10 s margins together cover most of the rough terrain's "
+                "incline range", None)
 
     def composite_job(self, comp: Controller, start: ring_mod.Ring, by_name: dict,
                       chosen: list[str]) -> Job:
@@ -195,27 +315,35 @@ class Experiment(rundir.RunDir):
 
     def baseline(self) -> Controller:
         """The initial controller (the passive walker, HZD) as walked in the trials."""
-        raise NotImplementedError
+        return self.initial
 
     def baseline_alias(self, singles: list[Named]) -> str | None:
-        """A ring that *is* the baseline exactly (its walks are the baseline's), or None."""
-        return None
+        """The initial ring when it *is* the baseline exactly, or None: the zero policy's
+        ring has all gains zero, so its walks are the baseline's (and cost no second
+        compilation)."""
+        name, ring = singles[0]
+        zero = (isinstance(self.initial.policy, simulate.ZeroPolicy)
+                and not np.any(np.asarray(ring.params.gains)))
+        return name if zero else None
 
     def showcase(self) -> terrain_mod.TileTerrain:
-        raise NotImplementedError
+        """The showcase terrain (Figs. 2-3): the trials' first kind, ``showcase_seed``."""
+        return self.config.trials.terrain(self.config.trials.showcase_seed)
 
     @classmethod
     def trial_terrains(cls, config: Any) -> dict[str, list[terrain_mod.TileTerrain]]:
-        """``{kind: terrains}`` of a configuration, kinds from :attr:`trial_kinds` (a
-        class method: the RL baseline walks the same terrains)."""
-        raise NotImplementedError
+        """``{kind: terrains}`` of a configuration's :class:`RoughTrials` (a class method:
+        the RL baseline walks the same terrains)."""
+        t = config.trials
+        return {kind: [t.terrain(t.first_seed + i, kind) for i in range(t.terrains)]
+                for kind in t.waypoints()}
 
     def terrains_info(self) -> dict:
-        raise NotImplementedError
+        return self.config.trials.info()
 
     def trial_range(self) -> tuple[float, float]:
         """The lowest and highest incline of the trial terrains."""
-        raise NotImplementedError
+        return self.config.trials.range()
 
     def mfpt_terrains(self) -> dict[str, st.Model]:
         """``{label: stochastic terrain}`` of the MFPT tables: ``iid`` slopes
@@ -242,8 +370,15 @@ class Experiment(rundir.RunDir):
         raise NotImplementedError
 
     @classmethod
-    def configure(cls, config: Any) -> Any:
-        """Apply the command line's options of this experiment (none by default)."""
+    def configure(cls, config: Any, **given: Any) -> Any:
+        """Apply the command line's options of this experiment (:attr:`options`) to
+        ``config``; ``anchor`` (a flag) sets ``anchor_incline`` to the trials' lowest
+        incline."""
+        for key, value in given.items():
+            if key == "anchor":
+                value = config.trials.range()[0]
+            *outer, last = cls.options[key].split(".")
+            config = _replace_nested(config, outer, last, value)
         return config
 
     @classmethod
@@ -522,7 +657,7 @@ class Experiment(rundir.RunDir):
                                 terrain_mod.load(self.path("rough_terrain.json")),
                                 dt=self.config.dt, name="composite")
         trials = res.trials
-        text = {"kinds": {kind: kind for kind in self.trial_kinds},
+        text = {"kinds": {kind: kind for kind in self.config.trials.waypoints()},
                 "success": f"{self.title}: success over {trials['terrains']['n']} random "
                            "rough terrains"} | self.figure_texts(res, walk)
         entries = [{"label": self.margin_label(m), "incline": m["incline"],
@@ -553,6 +688,22 @@ class Experiment(rundir.RunDir):
                 title=f"{self.walker_name}: MFPT on i.i.d. slopes around "
                       f"{res.mfpt['sigma']['mean']} rad (Monte Carlo, 95% intervals)"))
         return [os.path.basename(p) for p in out]
+
+
+def _replace_nested(config: Any, outer: list[str], last: str, value: Any) -> Any:
+    """``config`` with the field ``outer[0]. ... .last`` replaced by ``value``."""
+    if not outer:
+        return dataclasses.replace(config, **{last: value})
+    inner = getattr(config, outer[0])
+    return dataclasses.replace(config, **{outer[0]: _replace_nested(inner, outer[1:], last,
+                                                                      value)})
+
+
+def composite_summary(res: Result) -> dict:
+    """The composite's PE count, margins and Floquet multipliers (``summary.json``)."""
+    return {"n_pe": int(res.composite.params.centers.shape[0]),
+            "margins": res.composite_measure["margins"],
+            "multipliers": res.composite_measure.get("multipliers")}
 
 
 def choose_composite(measured: list[dict], low: float, high: float, size: int) -> list[str]:

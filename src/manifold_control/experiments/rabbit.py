@@ -18,41 +18,32 @@ their measured effects are in the documentation (``docs/rabbit.md``).
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
-import numpy as np
-
-from manifold_control import terrain as terrain_mod
 from manifold_control.control import hzd
 from manifold_control.control import ring as ring_mod
 from manifold_control.experiments import engine
-from manifold_control.experiments.engine import choose_composite
 from manifold_control.learning import pathwise, rewards
 
 
 @dataclass(frozen=True)
-class RabbitTrialConfig:
+class RabbitTrialConfig(engine.RoughTrials):
     """Rough terrains of Fig. 3's kind: 0 -> high -> low -> 0 in tiles ``step`` apart."""
 
-    terrains: int = 30
+    INFO = ("low", "high")
+
     first_seed: int = 2000
-    showcase_seed: int = 0
     low: float = -0.05
     high: float = 0.15
     step: float = 0.025
-    min_length: float = 0.4
-    max_length: float = 1.2
     #: validation terrains (other seeds than the trials' and the showcase's) on which the
     #: anchor's partner is chosen
     validation: int = 5
     validation_first_seed: int = 3000
 
-    def terrain(self, seed: int) -> terrain_mod.TileTerrain:
-        return terrain_mod.rough(seed, start=0.0, extreme=self.high, step=self.step,
-                                 waypoints=(self.high, self.low, 0.0),
-                                 length_range=(self.min_length, self.max_length))
+    def waypoints(self):
+        return {"random": (self.high, self.low, 0.0)}
 
 
 @dataclass(frozen=True)
@@ -121,9 +112,6 @@ class RabbitConfig:
             mfpt=engine.MfptConfig(stride_budget=0, rings="chosen"))
 
 
-ANCHOR = "anchor"
-
-
 class RabbitExperiment(engine.Experiment):
     """The RABBIT spec of :class:`~manifold_control.experiments.engine.Experiment`."""
 
@@ -132,36 +120,17 @@ class RabbitExperiment(engine.Experiment):
     gif_options = {"speedup": 2.0}
     projections = ((0, 5, "torso-stance thigh: q31 vs dq31"),
                    (3, 8, "swing knee: q42 vs dq42"))
+    options = {"eta_fraction": "eta_fraction", "u_max": "u_max",
+               "effort_form": "effort_form", "anchor": "anchor_incline"}
 
-    def __init__(self, out: str, config: RabbitConfig, progress: bool = True,
-                 workers: int | None = None):
-        # the reward first: a bad effort_form is refused before anything is written
-        self.reward = rewards.RabbitReward(config.velocity_weight, config.u_max,
-                                           config.effort_form)
-        super().__init__(out, config, progress, workers)
-        _, self.hzd_policy, self.hzd_params, self.hzd_x0 = hzd.default_controller(self.walker)
+    @staticmethod
+    def reward_of(config):
+        return rewards.RabbitReward(config.velocity_weight, config.u_max, config.effort_form)
 
-    def _fit_hzd(self, incline: float, **kwargs) -> ring_mod.Ring:
-        return ring_mod.build_ring(self.walker, self.hzd_policy, self.hzd_params,
-                                   self.hzd_x0, incline=incline, seed=self.config.seed,
-                                   **{"options": self.config.ring} | kwargs)
-
-    def initial_rings(self):
-        """The HZD controller's ring, and the optional anchor: the HZD controller on
-        ``anchor_incline`` with the initial ring's M, sigma and PE spacing (or
-        ``anchor_pe`` PEs)."""
-        cfg = self.config
-        name = self.ring_name(self.branches()[0], 0)
-        start = self.cached_ring(name, lambda: self._fit_hzd(cfg.start_incline))
-        if cfg.anchor_incline is None:
-            return (name, start), []
-        p = start.params
-        anchor = self.cached_ring(ANCHOR, lambda: self._fit_hzd(
-            cfg.anchor_incline, scale=np.asarray(p.scale), sigma=float(p.sigma),
-            spacing=ring_mod.manifold_spacing(p) if cfg.anchor_pe is None else None,
-            options=(cfg.ring if cfg.anchor_pe is None
-                     else dataclasses.replace(cfg.ring, n_pe=cfg.anchor_pe))), role="anchor")
-        return (name, start), [(ANCHOR, anchor)]
+    def initial_controller(self):
+        """The HZD controller of the walker's shipped gait."""
+        _, policy, params, x0 = hzd.default_controller(self.walker)
+        return engine.Controller("hzd", policy, params, x0)
 
     def branches(self):
         cfg = self.config
@@ -178,59 +147,20 @@ class RabbitExperiment(engine.Experiment):
                                      method=cfg.gradient_method, on_previous_incline=True,
                                      probe_step=cfg.probe_step)
 
-    def jobs(self, rings, extra):
-        """HZD (its gait's numbers are the shipped gait file's), every iteration, the
-        anchor."""
+    def baseline_job(self):
+        """HZD, its gait's numbers from the shipped gait file."""
         gait = hzd.load_gait(self.walker)
         keys = ("multipliers", "stable", "period", "step_length", "speed", "cost")
-        return ([engine.Job(self.baseline(), self.config.start_incline,
-                            {"iteration": -1, "controller": "hzd"} | {k: gait[k] for k in keys},
-                            floquet=False)]
-                + [engine.Job(engine.Controller.of_ring(name, ring), ring.incline,
-                              {"iteration": ring.iteration, "controller": "ring"})
-                   for name, ring in rings]
-                + [engine.Job(engine.Controller.of_ring(name, ring), ring.incline,
-                              {"iteration": None, "controller": "anchor"})
-                   for name, ring in extra])
+        return engine.Job(self.initial, self.config.start_incline,
+                          {"iteration": -1, "controller": "hzd"} | {k: gait[k] for k in keys},
+                          floquet=False)
 
-    def choose(self, rings, extra, measured):
-        cfg, t = self.config, self.config.trials
-        if not extra:
-            return (choose_composite(measured[1:len(rings) + 1], t.low, t.high,
-                                     cfg.composite_rings),
-                    "the rings whose 10 s margins together cover most of the rough "
-                    "terrain's incline range", None)
-        candidates = rings if cfg.partner_candidates is None else rings[-cfg.partner_candidates:]
-        grounds = [t.terrain(t.validation_first_seed + i) for i in range(t.validation)]
-        partner, tested = self.best_partner(extra[0], candidates, grounds,
-                                            t.validation_first_seed)
-        return (sorted([ANCHOR, partner]),
-                "the anchor (HZD on the terrain's lowest incline) and the iteration whose "
-                "composite with it crosses the most validation terrains (ties: the later "
-                "iteration)", tested)
+    def job_keys(self, role):
+        return {"controller": role}
 
     def composite_job(self, comp, start, by_name, chosen):
         return engine.Job(comp, start.incline, {"iteration": None, "controller": "composite",
                                                 "rings": chosen}, floquet=False)
-
-    def baseline(self):
-        return engine.Controller("hzd", self.hzd_policy, self.hzd_params, self.hzd_x0)
-
-    def showcase(self):
-        return self.config.trials.terrain(self.config.trials.showcase_seed)
-
-    @classmethod
-    def trial_terrains(cls, config):
-        t = config.trials
-        return {"random": [t.terrain(t.first_seed + i) for i in range(t.terrains)]}
-
-    def terrains_info(self):
-        t = self.config.trials
-        return {"n": t.terrains, "first_seed": t.first_seed, "low": t.low, "high": t.high,
-                "step": t.step}
-
-    def trial_range(self):
-        return self.config.trials.low, self.config.trials.high
 
     def margin_label(self, measured):
         return {"hzd": "HZD", "anchor": "anchor"}.get(measured["controller"],
@@ -288,24 +218,12 @@ class RabbitExperiment(engine.Experiment):
             "shaping_stopped": res.stopped.get("shaping"),
             "anchor": None if anchor_m is None else {
                 k: anchor_m.get(k) for k in ("incline", "margins", "multipliers", "stable",
-                                             "cost", "speed")} | {"file": f"rings/{ANCHOR}.npz"},
-            "composite": {"rings": res.chosen, "n_pe": int(res.composite.params.centers.shape[0]),
-                          "rule": res.composite.metadata["info"]["choice_rule"],
-                          "candidates": None if res.candidates is None else {
-                              name: c["crossed"] for name, c in res.candidates.items()},
-                          "margins": res.composite_measure["margins"],
-                          "multipliers": res.composite_measure.get("multipliers")}}
-
-    @classmethod
-    def configure(cls, config: RabbitConfig, *, eta_fraction: float | None = None,
-                  u_max: float | None = None, effort_form: str | None = None,
-                  anchor: bool = False) -> RabbitConfig:
-        """The command line's RABBIT options (``None``/``False``: the configuration's)."""
-        changes = {k: v for k, v in (("eta_fraction", eta_fraction), ("u_max", u_max),
-                                     ("effort_form", effort_form)) if v is not None}
-        if anchor:
-            changes["anchor_incline"] = config.trials.low
-        return dataclasses.replace(config, **changes)
+                                             "cost", "speed")}
+            | {"file": f"rings/{engine.ANCHOR}.npz"},
+            "composite": engine.composite_summary(res) | {
+                "rings": res.chosen, "rule": res.composite.metadata["info"]["choice_rule"],
+                "candidates": None if res.candidates is None else {
+                    name: c["crossed"] for name, c in res.candidates.items()}}}
 
 
 EXPERIMENT = RabbitExperiment

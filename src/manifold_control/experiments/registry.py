@@ -7,7 +7,7 @@ choices from these tables, so a new walker, controller or experiment is one entr
   :class:`~manifold_control.experiments.engine.Experiment`: ``start(out, config, *,
   progress, workers)`` runs it, ``config_class`` is its configuration (a frozen dataclass
   with a ``quick()`` variant), ``configure(config, **options)`` applies the command
-  line's experiment options (the ones it does not take are refused) and
+  line's experiment options (those not in its ``options`` are refused) and
   ``trial_terrains(config)`` gives the terrains the RL baseline walks too.
 * A **built-in controller** is a name (``passive``, ``hzd``) with a loader per walker that
   returns ``(walker, policy, params, start state)``, and the incline it was made for.
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import inspect
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any
@@ -56,9 +55,8 @@ def build_config(name: str, *, quick: bool = False, seed: int = 0,
     config = dataclasses.replace(spec.config_class.quick() if quick else spec.config_class(),
                                  seed=seed)
     given = {k: v for k, v in (options or {}).items() if v}
-    accepted = inspect.signature(spec.configure).parameters
     for key in given:
-        if key not in EXPERIMENT_OPTIONS or key not in accepted:
+        if key not in EXPERIMENT_OPTIONS or key not in spec.options:
             raise InputError(f"--{key.replace('_', '-')} does not apply to reproduce {name}")
     return spec.configure(config, **given)
 
