@@ -1,0 +1,72 @@
+"""The engine's generic hooks, on the specs' configurations (no run, no compilation)."""
+
+import dataclasses
+import types
+
+import numpy as np
+import pytest
+
+from manifold_control import simulate
+from manifold_control import terrain as terrain_mod
+from manifold_control.errors import InputError
+from manifold_control.experiments import compass, engine, rabbit, registry, threelink
+
+
+def _tiles(terrain: terrain_mod.TileTerrain) -> list[tuple[float, float]]:
+    return [(t.length, t.incline) for t in terrain.tiles]
+
+
+def test_round_trips_and_descents_are_the_rough_terrains_of_their_seeds():
+    t = compass.TrialConfig()
+    grounds = compass.CompassExperiment.trial_terrains(compass.CompassConfig())
+    assert list(grounds) == ["round_trip", "descent"] and len(grounds["descent"]) == 50
+    trip = terrain_mod.rough(1003, extreme=-0.15, step=0.01)
+    assert _tiles(grounds["round_trip"][3]) == _tiles(trip)
+    assert grounds["round_trip"][3].info == trip.info  # rough's default path: no waypoints
+    descent = grounds["descent"][3]
+    assert descent.info["waypoints"] == [-0.15]
+    assert min(p for _, p in _tiles(descent)) == pytest.approx(-0.15)
+    assert t.range() == (-0.15, 0.0)
+    assert t.info() == {"n": 50, "first_seed": 1000, "step": 0.01, "extreme": -0.15}
+    no_descents = dataclasses.replace(t, descents=False)
+    assert list(no_descents.waypoints()) == ["round_trip"]
+
+
+def test_rabbit_terrains_visit_high_then_low():
+    t = rabbit.RabbitTrialConfig()
+    ground = t.terrain(2000)
+    inclines = [p for _, p in _tiles(ground)]
+    assert max(inclines) == pytest.approx(0.15) and min(inclines) == pytest.approx(-0.05)
+    assert inclines.index(max(inclines)) < inclines.index(min(inclines))
+    assert inclines[-1] == pytest.approx(0.0)
+    assert t.range() == (-0.05, 0.15)
+    assert threelink.ThreeLinkTrialConfig().range() == (-0.06, 0.06)
+    assert t.info() == {"n": 30, "first_seed": 2000, "step": 0.025, "low": -0.05, "high": 0.15}
+
+
+def test_options_reach_nested_fields_and_others_are_refused():
+    cfg = registry.build_config("compass", options={"batch": 8})
+    default = compass.CompassConfig().search
+    assert cfg.search.batch == 8 and cfg.search.horizon_steps == default.horizon_steps
+    cfg = registry.build_config("rabbit", options={"anchor": True, "u_max": 100.0})
+    assert cfg.anchor_incline == -0.05 and cfg.u_max == 100.0
+    assert registry.build_config("threelink", options={"anchor": True}).anchor_incline == -0.06
+    with pytest.raises(InputError, match="--anchor does not apply"):
+        registry.build_config("compass", options={"anchor": True})
+    with pytest.raises(InputError, match="--batch does not apply"):
+        registry.build_config("rabbit", options={"batch": 2})
+
+
+def _spec(policy) -> engine.Experiment:
+    """An experiment object with only what baseline_alias reads (no run directory)."""
+    exp = object.__new__(compass.CompassExperiment)
+    exp.__dict__["initial"] = engine.Controller("x", policy, None, np.zeros(4))
+    return exp
+
+
+def test_the_zero_policy_ring_is_the_passive_walker_and_no_other_is():
+    zero = types.SimpleNamespace(params=types.SimpleNamespace(gains=np.zeros((3, 5, 1))))
+    some = types.SimpleNamespace(params=types.SimpleNamespace(gains=np.full((3, 5, 1), 1e-9)))
+    assert _spec(simulate.ZeroPolicy(1)).baseline_alias([("ring_start", zero)]) == "ring_start"
+    assert _spec(simulate.ZeroPolicy(1)).baseline_alias([("ring_start", some)]) is None
+    assert _spec(lambda p, x: x[:1]).baseline_alias([("ring_start", zero)]) is None
