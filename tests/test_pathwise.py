@@ -10,6 +10,7 @@ compilation); they run with ``MANIFOLD_CONTROL_SLOW=1``.
 
 import dataclasses
 import os
+from typing import ClassVar
 
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +20,7 @@ from manifold_control import simulate, terrain
 from manifold_control.control import manifold
 from manifold_control.experiments import checks
 from manifold_control.learning import gradcheck, pathwise, rewards
+from manifold_control.walkers.compass_gait import CompassGait
 
 DIRECTIONS = 20
 SLOW = pytest.mark.skipif(not os.environ.get("MANIFOLD_CONTROL_SLOW"),
@@ -182,6 +184,31 @@ def test_forward_options_are_checked(compass_problem):
     with pytest.raises(ValueError):
         pathwise.value_and_grad(p.walker, p.reward, p.params, p.x0, ground=p.ground,
                                 seconds=0.1, method="adjoint")
+
+
+@dataclasses.dataclass(frozen=True)
+class HipLimitedCompass(CompassGait):
+    """The compass gait with a hip actuator that saturates at 0.013 N m: the test ring's
+    torques (0.004 ... 0.024 N m) exceed it about a third of the time."""
+
+    torque_limit: ClassVar[float | None] = 0.013
+
+
+def test_gradients_through_saturated_torques(compass_problem, compass):
+    p = dataclasses.replace(compass_problem, walker=HipLimitedCompass())
+    res = _check(p)
+    rec = simulate.rollout(p.walker, manifold.action, p.params, jnp.asarray(p.x0),
+                           ground=p.ground, seconds=p.seconds,
+                           options=simulate.SimOptions(dt=p.dt, record=True))
+    u = np.abs(np.asarray(rec.dense.u))
+    assert u.max() == pytest.approx(0.013) and 0.1 < np.mean(u >= 0.013 - 1e-15) < 0.6
+    assert res["fd_impacts"] == {int(res["base"].n_impacts)}
+    assert np.max(_directional_errors(res["dirs"], res["fd"], res["g_rev"])) < 1e-5
+    fwd = res["fwd"][("full", "step")].grad
+    assert gradcheck.relative_difference(fwd, res["g_rev"]) < 1e-8
+    # saturation changes the walk and its gradient
+    assert abs(float(res["v_rev"]) - float(compass["v_rev"])) > 1e-6
+    assert gradcheck.relative_difference(res["g_rev"], compass["g_rev"]) > 1e-2
 
 
 @pytest.fixture(scope="module")

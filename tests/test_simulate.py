@@ -230,3 +230,28 @@ it)."""
         float(np.sum(batch.time)))
     jax.jit(lambda x: _run(compass, x, seconds=0.5).x)(x0)
     assert counter.snapshot().simulated_s == after_batch.simulated_s
+
+
+def _constant_torque(params, x):
+    """A policy commanding ``params`` (1,) N m at the hip, whatever the state."""
+    return params
+
+
+def test_torques_saturate_at_the_walkers_limit():
+    from manifold_control.walkers.compass_gait import CompassGait
+
+    class Limited(CompassGait):
+        torque_limit = 0.01
+
+    walker, plain = Limited(), CompassGait()
+    opts = simulate.SimOptions(dt=1e-2, record=True)
+    ground = terrain.slope(-0.05)
+    big = simulate.rollout(walker, _constant_torque, jnp.array([5.0]), walker.default_state(),
+                           ground=ground, seconds=2.0, options=opts)
+    at = simulate.rollout(plain, _constant_torque, jnp.array([0.01]), plain.default_state(),
+                          ground=ground, seconds=2.0, options=opts)
+    # 5 N m commanded on the limited walker is 0.01 N m applied: the same walk
+    np.testing.assert_array_equal(np.asarray(big.dense.x), np.asarray(at.dense.x))
+    np.testing.assert_array_equal(np.asarray(big.dense.u), 0.01)
+    assert np.asarray(walker.saturate(jnp.array([-3.0, 0.004]))).tolist() == [-0.01, 0.004]
+    assert plain.saturate(jnp.array([5.0])).tolist() == [5.0]

@@ -187,16 +187,21 @@ def hip_world(walker: base.Walker, x: Array, foot: Array) -> tuple[Array, Array]
 
 def closed_loop_field(walker: base.Walker, policy: Policy, params: Any,
                       x: Array) -> tuple[Array, Array]:
-    """``(ẋ, u)`` of the closed loop ``ẋ = f(x, policy(params, x))``.
+    """``(ẋ, u)`` of the closed loop ``ẋ = f(x, sat(policy(params, x)))``, ``u`` the applied
+    torques: the commanded ones saturated at the walker's ``torque_limit``
+    (:meth:`~manifold_control.walkers.base.Walker.saturate`).
 
     A policy with a ``closed_loop(walker, params, x) -> (ẋ, u)`` method (e.g. the HZD
     controller, which shares the mass matrix between its torques and the dynamics) is
-    asked for both; any other policy is called and the walker's dynamics applied.
+    asked for both, if it saturates at the walker's limit or below (``torque_limit``);
+    any other policy is called and the walker's dynamics applied.
     """
     hook = getattr(policy, "closed_loop", None)
-    if hook is not None:
+    own = getattr(policy, "torque_limit", None)
+    if hook is not None and (walker.torque_limit is None
+                             or (own is not None and own <= walker.torque_limit)):
         return hook(walker, params, x)
-    u = policy(params, x)
+    u = walker.saturate(policy(params, x))
     return walker.dynamics(x, u), u
 
 
@@ -440,10 +445,10 @@ def _rollout(params, x0, ground, foot0, goal_x, limits=None, *, walker, policy, 
         t, xs, feet = (a.reshape((-1,) + a.shape[2:]) for a in dense)
         # in batches: a vmap over every recorded state would hold (states x PEs x n)
         # intermediates of a manifold policy at once (gigabytes for a long walk)
-        u = lax.map(lambda x: policy(params, x), xs, batch_size=_RECORD_BATCH)
+        u = lax.map(lambda x: walker.saturate(policy(params, x)), xs, batch_size=_RECORD_BATCH)
         dense_out = Dense(jnp.concatenate([jnp.zeros(1), t]), jnp.concatenate([x0[None], xs]),
                           jnp.concatenate([foot0[None], feet]),
-                          jnp.concatenate([policy(params, x0)[None], u]))
+                          jnp.concatenate([walker.saturate(policy(params, x0))[None], u]))
     return Rollout(outcome, carry.n_imp, carry.t, carry.z[:n], carry.foot, carry.z[n],
                    carry.z[n + 1], x0, foot0, log, dense_out)
 

@@ -44,7 +44,7 @@ from manifold_control.walkers.rabbit import Rabbit
 #: the robot's walking speed (m/s), the design target
 TARGET_SPEED = 0.75
 #: RABBIT's peak actuator torque (N m): the design bound and the controller's saturation
-TORQUE_LIMIT = 150.0
+TORQUE_LIMIT = Rabbit.torque_limit
 #: bound on the zero dynamics' multiplier δ²
 MAX_MULTIPLIER = 0.8
 #: lowest phase rate along the step (rad/s)

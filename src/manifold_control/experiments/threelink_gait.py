@@ -36,7 +36,7 @@ from manifold_control.walkers.threelink import ThreeLink
 #: the wider range of slopes (docs/threelink.md)
 TARGET_SPEED = 1.0
 #: bound on every torque (N m): the design bound and the controller's saturation
-TORQUE_LIMIT = 50.0
+TORQUE_LIMIT = ThreeLink.torque_limit
 #: swing-foot clearance (m) over the second half of the step ...
 CLEARANCE = 0.04
 #: ... from this phase on

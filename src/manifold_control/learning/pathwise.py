@@ -211,15 +211,17 @@ def _forward(params, x0, ground, foot0, weights, *, walker, reward, n_steps, dt,
         return jnp.concatenate([walker.dynamics(x, u), reward(walker, x, u)[None]])
 
     def field(y):
-        return open_field(y, manifold.action(params, y[:n]))
+        return open_field(y, walker.saturate(manifold.action(params, y[:n])))
 
     def linear_field(state):
-        """(y, s) -> (dy/dt, ds/dt): closed loop and its sensitivity equations (eq. 7)."""
+        """(y, s) -> (dy/dt, ds/dt): closed loop and its sensitivity equations (eq. 7);
+        a saturated torque does not depend on the gains."""
         y, s = state
         x = y[:n]
-        u = manifold.action(params, x)
+        command = manifold.action(params, x)
         a = jax.jacfwd(field)(y)  # [f_x + f_u pi_x ; r_x + r_u pi_x], (n+1, n+1)
-        bu = jax.jacfwd(lambda v: open_field(y, v))(u)  # [f_u ; r_u], (n+1, m)
+        # [f_u ; r_u] times d sat(u)/du, (n+1, m)
+        bu = jax.jacfwd(lambda v: open_field(y, walker.saturate(v)))(command)
         feats = manifold.features(params, x)  # du_j/dG_ikl = F_ik delta_jl
         b = (bu[:, None, None, :] * feats[None, :, :, None]).reshape(n + 1, n_gains)
         return field(y), a @ s + b

@@ -58,6 +58,9 @@ class Walker(abc.ABC):
     #: the longest stride (s): no heel strike within it is ``no_impact``; it bounds the
     #: settling and the recording of a cycle
     max_stride_time: ClassVar[float] = 3.0
+    #: the actuators' peak torque (N m): every walk saturates each torque to +-this
+    #: (:meth:`saturate`); ``None``: unbounded
+    torque_limit: ClassVar[float | None] = None
 
     @property
     def n_state(self) -> int:
@@ -66,6 +69,13 @@ class Walker(abc.ABC):
     @property
     def n_control(self) -> int:
         return len(self.control_labels)
+
+    def saturate(self, u: Array) -> Array:
+        """The torques the actuators apply for the commanded ``u``: each clipped to
+        ``+-torque_limit`` (``u`` itself if the walker has no limit)."""
+        if self.torque_limit is None:
+            return u
+        return jnp.clip(u, -self.torque_limit, self.torque_limit)
 
     @property
     def n_q(self) -> int:

@@ -214,6 +214,8 @@ class Rabbit(base.Walker):
     #: the torso angle q1 is not; phase θ = -q31 - q41/2 - q1 (TAC's choice, increasing)
     hzd_actuated: ClassVar[tuple[int, ...]] = (0, 1, 2, 3)
     hzd_phase: ClassVar[tuple[float, ...]] = (-1.0, 0.0, -0.5, 0.0, -1.0)
+    #: RABBIT's peak actuator torque (Chevallereau et al., IEEE CSM 2003)
+    torque_limit: ClassVar[float | None] = 150.0
 
     params: RabbitParams = field(default_factory=RabbitParams.tac)
     armed_margin: float = 0.05

@@ -133,6 +133,9 @@ class ThreeLink(base.Walker):
     control_labels: ClassVar[tuple[str, ...]] = ("stance_hip", "swing_hip")
     hzd_actuated: ClassVar[tuple[int, ...]] = (0, 1)
     hzd_phase: ClassVar[tuple[float, ...]] = (-1.0, 0.0, -1.0)
+    #: the actuators' bound: about M_T g l = 49 N m, the torso's largest static torque
+    #: about the hip (no published figure; ``docs/threelink.md``)
+    torque_limit: ClassVar[float | None] = 50.0
 
     params: ThreeLinkParams = field(default_factory=ThreeLinkParams)
     armed_margin: float = 0.1
