@@ -304,7 +304,7 @@ class Experiment(rundir.RunDir):
         size = getattr(cfg, "composite_rings", None)
         if size is None:
             return [name for name, _ in rings], "every ring (Sec. III-C.2)", None
-        first = 1 if self.baseline_job() else 0
+        first = len(measured) - len(rings) - len(extra)  # the baseline's measurement, if any
         return (choose_composite(measured[first:first + len(rings)], *self.trial_range(), size),
                 "the rings whose 10 s margins together cover most of the rough terrain's "
                 "incline range", None)
