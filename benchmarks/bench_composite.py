@@ -5,8 +5,9 @@ sum (eq. 3), so each evaluation costs in proportion to its PE count. This benchm
 batched strides (``mfpt.Strides``: one stride from each of ``--batch`` states, on slopes
 drawn from N(incline, ``--std``²), one thread) and single strides (one compiled
 ``simulate.rollout`` each) under one ring and under the composite, and checks the
-evaluation the walks use (:func:`manifold_control.control.manifold.action`, batched and
-compiled as in a walk) against eq. 3 written out in NumPy extended precision, with the
+evaluation the walks use (:func:`manifold_control.control.manifold.action_prepared`,
+which every rollout of ``action`` evaluates, batched and compiled as in a walk; and
+``action`` itself) against eq. 3 written out in NumPy extended precision, with the
 log-weights taken relative to the largest from center differences. The states checked are
 those of a recorded composite walk and random states far from every PE.
 
@@ -18,7 +19,8 @@ output is ``runs/compass``)::
 
 ``--json`` prints one JSON object with ``ring_us_per_stride``, ``composite_us_per_stride``
 and ``ratio`` (batched, per stride), the single-stride figures, and ``max_rel_error``
-(the largest of ``max_rel_error_walk`` and ``max_rel_error_far``). Compilation is
+(the largest of ``max_rel_error_walk`` and ``max_rel_error_far``; ``..._dense``: the
+same of ``action``). Compilation is
 excluded (each program runs once before the clock starts).
 """
 
@@ -65,9 +67,15 @@ def reference_action(params: manifold.ManifoldParams, states: np.ndarray) -> np.
     return np.asarray(out, dtype=np.float64)
 
 
-def max_rel_error(params: manifold.ManifoldParams, states: np.ndarray) -> float:
+def max_rel_error(params: manifold.ManifoldParams, states: np.ndarray,
+                  dense: bool = False) -> float:
     """``max_k |u(x_k) - u_ref(x_k)|_inf / |u_ref(x_k)|_inf`` with ``u`` batched, compiled."""
-    got = np.asarray(jax.jit(jax.vmap(manifold.action, (None, 0)))(params, jnp.asarray(states)))
+    if dense:
+        got = jax.jit(jax.vmap(manifold.action, (None, 0)))(params, jnp.asarray(states))
+    else:
+        got = jax.jit(jax.vmap(manifold.action_prepared, (None, 0)))(
+            manifold.prepare(params), jnp.asarray(states))
+    got = np.asarray(got)
     ref = reference_action(params, states)
     scale = np.maximum(np.max(np.abs(ref), axis=1), 1e-300)
     return float(np.max(np.max(np.abs(got - ref), axis=1) / scale))
@@ -143,6 +151,8 @@ def main() -> None:
     walk = walk_states(comp.pop("walker"), params, comp.pop("x0"), comp["incline"], 5.0, 7)
     far = far_states(params, 200, args.far, rng)
     err_walk, err_far = max_rel_error(params, walk), max_rel_error(params, far)
+    dense_walk, dense_far = (max_rel_error(params, walk, dense=True),
+                             max_rel_error(params, far, dense=True))
     out = {
         "ring": ring_path, "composite": comp_path,
         "ring_pes": ring["pes"], "composite_pes": comp["pes"], "batch": args.batch,
@@ -156,6 +166,8 @@ def main() -> None:
         "max_rel_error": max(err_walk, err_far),
         "max_rel_error_walk": err_walk, "walk_states": len(walk),
         "max_rel_error_far": err_far, "far_states": len(far), "far_distance": args.far,
+        "max_rel_error_dense": max(dense_walk, dense_far),
+        "max_rel_error_walk_dense": dense_walk, "max_rel_error_far_dense": dense_far,
         "cpus": os.cpu_count(), "machine": platform.machine(),
         "load_average": os.getloadavg()[0],
     }
@@ -171,7 +183,8 @@ def main() -> None:
           f"{out['single_ratio']:.2f}× single   (load average {out['load_average']:.1f} on "
           f"{out['cpus']} CPUs)")
     print(f"eq. 3 against extended precision: {err_walk:.1e} over {len(walk)} walk states, "
-          f"{err_far:.1e} over {len(far)} states {args.far:g} scaled units away")
+          f"{err_far:.1e} over {len(far)} states {args.far:g} scaled units away "
+          f"(action itself: {dense_walk:.1e}, {dense_far:.1e})")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ starts).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -37,6 +38,12 @@ from manifold_control.analysis import mfpt
 from manifold_control.experiments import walking
 
 
+@functools.cache
+def _without_prepare(policy):
+    """``policy`` evaluated as it is, every parameter term redone at every call."""
+    return lambda params, x: policy(params, x)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--controller", default="passive")
@@ -49,6 +56,9 @@ def main() -> None:
     ap.add_argument("--serial", type=int, default=300, help="strides of the serial loop")
     ap.add_argument("--chunk", type=int, default=None,
                     help="rows per compiled stride call (default: mfpt.default_chunk)")
+    ap.add_argument("--dense", action="store_true",
+                    help="eq. 3 by manifold.action, its parameter terms redone at every call "
+                         "(default: manifold.action_prepared)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
@@ -58,6 +68,8 @@ def main() -> None:
     near = walking.start_near(args.controller, mean)  # a composite: its ring for the slope
     if near is not None:
         x0 = near[0]
+    if args.dense:  # without the simulator's hook (simulate.prepared_policy)
+        policy = _without_prepare(policy)
     strides = mfpt.Strides(walker, policy, params, dt=args.dt, chunk=args.chunk)
     t = time.perf_counter()
     x, settled = mfpt.settled(strides, x0, mean)  # compiles the single stride
@@ -91,6 +103,7 @@ def main() -> None:
            "mesh_strides": msh.strides, "mesh_wall_s": msh.wall_s, "mesh_sim_s": msh.sim_s,
            "batched_strides_per_s": batched, "serial_strides_per_s": serial,
            "speedup": batched / serial, "batch_chunk": strides.chunk,
+           "eq3": "dense" if args.dense else "prepared",
            "compile_s": compile_s, "mfpt": msh.mfpt, "mfpt_start": msh.mfpt_start,
            "settled": settled, "started_from_ring": near[1] if near is not None else None,
            "cpus": os.cpu_count(), "machine": platform.machine(),

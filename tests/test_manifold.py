@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from manifold_control import simulate
 from manifold_control.control import manifold as mf
 
 N_STATE = 4
@@ -76,6 +77,7 @@ _jac = jax.jit(mf.action_state_jacobian)
 _jac_rev = jax.jit(jax.jacrev(mf.action, argnums=1))
 _dense = jax.jit(jax.vmap(mf.action, (None, 0)))
 _fast = jax.jit(jax.vmap(mf.action_fast, (None, 0)))
+_prepared = jax.jit(jax.vmap(mf.action_prepared, (None, 0)))
 _fast_and_level = jax.jit(
     jax.vmap(lambda index, x: (mf.action_fast(index, x), mf.fast_level(index, x)), (None, 0))
 )
@@ -135,6 +137,7 @@ def test_zero_policy_is_exactly_zero():
     states = np.concatenate([near_states(p, 20), far_states(p, 20)])
     assert np.all(np.asarray(_dense(p, states)) == 0.0)
     assert np.all(np.asarray(_fast(mf.build_fast_index(p), states)) == 0.0)
+    assert np.all(np.asarray(_prepared(mf.prepare(p), states)) == 0.0)
 
 
 def test_far_states_are_finite_and_follow_the_nearest_pe():
@@ -275,6 +278,30 @@ def test_jit_and_vmap_equal_eager():
 
 
 # --- construction -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n_rings", [1, 20], ids=["ring", "composite"])
+def test_action_prepared_is_action(n_rings):
+    """Eq. 3 from the prepared terms: the same action to round-off, near and far from
+    the PEs, with action's derivatives (in x, and in the gains through prepare)."""
+    p = ring_params(m=2)[0] if n_rings == 1 else stacked(n_rings, m=2)[0]
+    prep = mf.prepare(p)
+    near, far = near_states(p, 100), far_states(p, 20)
+    assert rel_err(_prepared(prep, near), _dense(p, near)) < 1e-12
+    for x in far:  # 1e3 scaled units away: the log-weights round at ~eps sigma |y| |z|
+        assert rel_err(_prepared(prep, x[None])[0], _act(p, x)) < 1e-9
+    x = jnp.asarray(near[0])
+    assert rel_err(jax.jacfwd(mf.action_prepared, argnums=1)(prep, x), _jac(p, x)) < 1e-13
+    assert rel_err(jax.jacrev(mf.action_prepared, argnums=1)(prep, x), _jac_rev(p, x)) < 1e-13
+    grad = jax.grad(lambda g: mf.action_prepared(mf.prepare(p._replace(gains=g)), x)[0])(
+        p.gains)
+    assert rel_err(grad, mf.action_gain_jacobian(p, x)[0]) < 1e-12
+    # the simulator's hook: a rollout of action evaluates action_prepared
+    policy, params = simulate.prepared_policy(mf.action, p)
+    assert policy is mf.action_prepared and rel_err(params.offsets, prep.offsets) == 0.0
+    zero = simulate.ZeroPolicy(2)
+    other = simulate.prepared_policy(zero, p)  # any other policy is left as it is
+    assert other[0] is zero and other[1] is p
 
 
 def test_sigma_rule_is_met_tightly():

@@ -50,6 +50,19 @@ from manifold_control import terrain as terrain_mod
 from manifold_control.walkers import base
 
 Policy = Callable[[Any, Array], Array]
+
+
+def prepared_policy(policy: Policy, params: Any) -> tuple[Policy, Any]:
+    """What a rollout evaluates for ``policy`` at ``params``.
+
+    A policy with a ``prepare(params) -> (policy, params)`` attribute (the manifold
+    controller's :func:`~manifold_control.control.manifold.action`, whose eq. 3 has
+    terms that depend on the parameters only) is evaluated as what that returns, computed
+    once per rollout outside the integration loop; it must give the same actions to
+    round-off and the same derivatives. Any other policy is evaluated as it is.
+    """
+    prepare = getattr(policy, "prepare", None)
+    return prepare(params) if prepare is not None else (policy, params)
 Reward = Callable[[base.Walker, Array, Array], Array]
 
 #: Newton iterations on the Hermite interpolant when locating an impact
@@ -394,6 +407,7 @@ def _rollout(params, x0, ground, foot0, goal_x, limits=None, *, walker, policy, 
     # resolving once per chunk costs it once per _CHUNK steps. Each trajectory keeps its
     # own clock, so the idling changes no result. Only the outer loop stacks outputs.
     n = walker.n_state
+    policy, params = prepared_policy(policy, params)
     early_exit = options.early_exit and not options.record
     if limits is None:
         limits = limits_for(n_steps, options)
