@@ -50,6 +50,7 @@ from manifold_control import terrain as terrain_mod
 from manifold_control.walkers import base
 
 Policy = Callable[[Any, Array], Array]
+Reward = Callable[[base.Walker, Array, Array], Array]
 
 
 def prepared_policy(policy: Policy, params: Any) -> tuple[Policy, Any]:
@@ -63,7 +64,7 @@ def prepared_policy(policy: Policy, params: Any) -> tuple[Policy, Any]:
     """
     prepare = getattr(policy, "prepare", None)
     return prepare(params) if prepare is not None else (policy, params)
-Reward = Callable[[base.Walker, Array, Array], Array]
+
 
 #: Newton iterations on the Hermite interpolant when locating an impact
 _HERMITE_ITERS = 6
