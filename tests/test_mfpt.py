@@ -133,12 +133,12 @@ def test_stride_budget_stops_the_same_walks_every_time():
 def _toy_mesh_step(fail_bin=None, limit=np.inf):
     """Stride map x' = 0.5 x + incline on a 1-D state; fails in ``fail_bin``'s incline or
     when |x'| exceeds ``limit``."""
-    def step(x, before, after, at):
-        xn = 0.5 * x + before[:, None]
-        ok = np.abs(xn[:, 0]) <= limit
+    def step(x, before, after, at):  # x (C, 1), before (C, M): every point on every bin
+        xn = 0.5 * x[:, None, :] + before[..., None]
+        ok = np.abs(xn[..., 0]) <= limit
         if fail_bin is not None:
             ok &= ~np.isclose(before, fail_bin)
-        return mfpt.StrideBatch(np.where(ok[:, None], xn, np.nan), ok,
+        return mfpt.StrideBatch(np.where(ok[..., None], xn, np.nan), ok,
                                 np.where(ok, base.RUNNING, base.FALL), ok * 1.0, ok * 1.0)
     return step
 
@@ -162,8 +162,9 @@ def test_mesh_agrees_with_monte_carlo_on_a_toy_walker():
     msh = mfpt.grow_mesh(step, np.zeros(1), mfpt.terrain_bins(model, 40), spacing=0.002)
 
     def mc_step(x, feet, rng):
-        phi = model.sample(rng, x.shape[0])
-        return step(x, phi, phi, np.ones_like(phi))
+        phi = model.sample(rng, x.shape[0])[:, None]  # one bin per walk
+        res = step(x, phi, phi, np.ones_like(phi))
+        return mfpt.StrideBatch(*(a[:, 0] for a in dataclasses.astuple(res)))
 
     mc = mfpt.walks_until_failure(mc_step, np.zeros(1), walks=2000, batch=1000,
                                   step_cap=10_000, seed=5)
@@ -186,6 +187,35 @@ def test_walk_bins_are_distributions_per_level():
 def passive(compass):
     strides = mfpt.Strides(compass, simulate.ZeroPolicy(1), None)
     return strides, mfpt.settle(strides, compass.default_state(), -0.05, count=15)
+
+
+@pytest.mark.parametrize("controller", ["passive", "manifold"])
+def test_one_flow_per_point_gives_every_bins_stride(passive, controller):
+    """Strides.on_grounds (one flow per state, simulate.first_impacts) gives the numbers
+    of one rollout per (state, ground) pair: outcomes, post-impact states, advances and
+    times, with strides that fall among them."""
+    from manifold_control.control import manifold
+
+    strides, x0 = passive
+    rng = np.random.default_rng(3)
+    if controller == "manifold":  # 12 PEs around the cycle, small torques
+        centers = x0 + 0.05 * rng.standard_normal((12, x0.size))
+        gains = 0.3 * rng.standard_normal((12, x0.size + 1, 1))
+        strides = dataclasses.replace(strides, policy=manifold.action, params=manifold.make_params(
+            centers, gains, np.ones(x0.size), 2.0))
+    x = x0 + 1e-2 * rng.standard_normal((strides.chunk + 5, x0.size))  # two pieces
+    phi = rng.uniform(-0.3, 0.1, (x.shape[0], 6))  # some strides fail
+    ground = st.slope_ground(phi)
+    shared = strides.on_grounds(x, ground)
+    pairs = strides(np.repeat(x, phi.shape[1], axis=0),
+                    (ground.xs.reshape(phi.size, -1), ground.ys.reshape(phi.size, -1)))
+    assert shared.ok.shape == phi.shape and shared.x.shape == phi.shape + (x0.size,)
+    assert shared.ok.any() and not shared.ok.all()
+    assert np.array_equal(shared.ok.ravel(), pairs.ok)
+    assert np.array_equal(shared.outcome.ravel(), pairs.outcome)
+    for a, b in ((shared.x.reshape(pairs.x.shape), pairs.x), (shared.dx.ravel(), pairs.dx),
+                 (shared.dt.ravel(), pairs.dt)):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
 
 
 def test_strides_on_threads_equal_one_thread(passive):

@@ -267,8 +267,9 @@ def _hermite(z0, z1, f0, f1, h, s):
 
 def _make_step(walker, policy, params, ground, goal_x, reward, options: SimOptions,
                limits: Limits):
-    """Build ``advance`` (one plain RK4 step, or idle while an impact is pending) and
-    ``resolve`` (locate the pending impact inside its step, reset, finish the step)."""
+    """Build ``advance`` (one plain RK4 step, or idle while an impact is pending),
+    ``resolve`` (locate the pending impact inside its step, reset, finish the step),
+    the closed loop's ``field`` and ``after_step`` (``advance`` given the step's end)."""
     n = walker.n_state
     dt = options.dt
     field = _augmented_field(walker, policy, params, reward)
@@ -315,14 +316,18 @@ def _make_step(walker, policy, params, ground, goal_x, reward, options: SimOptio
             done=c.done | finished,
         )
 
-    def advance(c: _Carry) -> _Carry:
-        z1 = rk4(field, c.z, dt)
+    def after_step(c: _Carry, z1: Array) -> _Carry:
+        """The trajectory after the step from ``c.z`` to ``z1``: that step taken, or, if
+        the guard crosses zero in it, the trajectory idling with the impact pending."""
         crossed = ((g_of(c.z, c.foot) > 0) & (g_of(z1, c.foot) <= 0) & walker.armed(z1[:n])
                    & ~c.done & ~c.pending)
         idle = c.pending | crossed
         stepped = checks(c, z1, c.foot, c.t + dt, c.t_last, c.n_imp)
         keep = jax.tree_util.tree_map(lambda a, b: jnp.where(idle, a, b), c, stepped)
         return keep._replace(pending=idle, z1=jnp.where(crossed, z1, c.z1))
+
+    def advance(c: _Carry) -> _Carry:
+        return after_step(c, rk4(field, c.z, dt))
 
     def resolve(c: _Carry):
         """Resolve a pending impact; returns the new carry and its log row (event time,
@@ -349,7 +354,7 @@ def _make_step(walker, policy, params, ground, goal_x, reward, options: SimOptio
         row = jnp.concatenate([(c.t + tau)[None], xm, zp, new_foot])
         return new._replace(pending=jnp.zeros((), bool)), row
 
-    return advance, resolve, field
+    return advance, resolve, field, after_step
 
 
 def _initial_carry(x0, foot0):
@@ -412,8 +417,8 @@ def _rollout(params, x0, ground, foot0, goal_x, limits=None, *, walker, policy, 
     early_exit = options.early_exit and not options.record
     if limits is None:
         limits = limits_for(n_steps, options)
-    advance, resolve, _ = _make_step(walker, policy, params, ground, goal_x, reward, options,
-                                     limits)
+    advance, resolve, _, _ = _make_step(walker, policy, params, ground, goal_x, reward,
+                                        options, limits)
     width = 2 * n + 5
 
     # Reverse mode: each step is rematerialized (jax.checkpoint), so the backward pass
@@ -597,6 +602,99 @@ def rollout_batch(
         compiled = fn.lower(*args, **static).compile()
         return lambda: _recorded(_cut_log(compiled(*args), options.max_impacts, batched=True))
     return _recorded(_cut_log(fn(*args, **static), options.max_impacts, batched=True))
+
+
+class FirstImpacts(NamedTuple):
+    """The first heel strike of one flow on each of several grounds
+    (:func:`first_impacts`); arrays have leading axes (states, grounds)."""
+
+    outcome: Array  #: outcome code at the end of the strike's step (``running``: walks on)
+    n_impacts: Array  #: 1 where the swing foot struck this ground, else 0
+    time: Array  #: strike time (s); NaN where none
+    x_post: Array  #: (n,) post-impact state; NaN where none
+    foot: Array  #: (2,) new stance foot, world frame; NaN where none
+    flow_time: Array  #: simulated time of the shared flow (s), per state
+
+
+def _first_impacts(params, x0, grounds, foot0, limits, *, walker, policy, options):
+    """One flow from ``x0`` and its first strike on each ground of ``grounds`` (G, K).
+
+    Until its first heel strike a trajectory does not depend on the ground: the closed
+    loop's flow is the ground's only through the guard and the outcome tests. So the flow
+    is integrated once, every ground keeps its own carry (the same steps until its guard
+    crosses zero, then idle with the impact pending, or frozen where it fell), and every
+    pending impact is resolved at the end, each by :func:`_make_step`'s own ``resolve``
+    on its ground: the numbers of one stride per ground, at the cost of one flow."""
+    n = walker.n_state
+    policy, params = prepared_policy(policy, params)
+    field = _augmented_field(walker, policy, params, None)
+
+    def parts(ground):
+        return _make_step(walker, policy, params, ground, jnp.inf, None, options, limits)
+
+    c0 = _initial_carry(x0, foot0)
+    carries = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (grounds.xs.shape[0],) + a.shape), c0)
+    after = jax.vmap(lambda g, c, z1: parts(g)[3](c, z1), in_axes=(0, 0, None))
+
+    def inner(state, _):
+        z, cs = state
+        z1 = rk4(field, z, options.dt)
+        return (z1, after(grounds, cs, z1)), None
+
+    def body(state):
+        (z, cs), _ = lax.scan(inner, state[:2], None, length=_CHUNK)
+        return z, cs, state[2] + 1
+
+    def flowing(state):
+        return jnp.any(~state[1].done & ~state[1].pending) & (state[2] < limits.n_chunks)
+
+    _, cs, _ = lax.while_loop(flowing, body, (c0.z, carries, 0))
+
+    def strike(ground, c):
+        new, row = parts(ground)[1](c)
+        kept = jax.tree_util.tree_map(lambda a, b: jnp.where(c.pending, a, b), new, c)
+        return kept, jnp.where(c.pending, row, jnp.nan)
+
+    cs, rows = jax.vmap(strike)(grounds, cs)
+    outcome = jnp.where(cs.done, cs.outcome, base.TOO_SLOW)
+    return FirstImpacts(outcome, cs.n_imp, rows[:, 0], rows[:, n + 1:2 * n + 1],
+                        rows[:, 2 * n + 3:2 * n + 5], jnp.max(cs.t))
+
+
+@functools.partial(jax.jit, static_argnames=("walker", "policy", "options"))
+def _first_impacts_batch(params, x0, grounds, foot0, limits, *, walker, policy, options):
+    return jax.vmap(lambda x, g, f: _first_impacts(params, x, g, f, limits, walker=walker,
+                                                   policy=policy, options=options))(
+        x0, grounds, foot0)
+
+
+def first_impacts(walker: base.Walker, policy: Policy, params: Any, x0: Array, *,
+                  grounds: terrain_mod.Terrain, seconds: float,
+                  options: SimOptions = SimOptions(),
+                  foot0: Array | None = None) -> FirstImpacts:
+    """The first heel strike from each state of ``x0`` (B, n) on each of its grounds
+    (``grounds`` of shape (B, G, K)): the strides of :func:`rollout_batch` with
+    ``stop_after=1`` from every (state, ground) pair, for one integrated flow per state
+    (the swing does not depend on the ground it will strike, see
+    :func:`_first_impacts`). The same numbers to round-off; a meshed chain's rounds
+    (every mesh point times every terrain bin) cost one flow per point.
+
+    ``options`` as for an ``early_exit`` rollout (``dt``, ``max_step_time``); the rollout
+    ends at the first impact of every ground. ``seconds`` bounds the flow.
+    """
+    n_steps = int(math.ceil(seconds / options.dt - 1e-9))
+    limits = limits_for(n_steps, dataclasses.replace(options, stop_after=1))
+    options = dataclasses.replace(options, stop_after=0, min_stride=SimOptions.min_stride,
+                                  max_impacts=1, record=False, early_exit=True)
+    x0 = jnp.asarray(x0, dtype=jnp.float64)
+    grounds = terrain_mod.pad(grounds, _bucket(int(grounds.xs.shape[-1]), 16))
+    foot0 = jnp.broadcast_to(jnp.zeros(2) if foot0 is None else jnp.asarray(foot0, jnp.float64),
+                             (x0.shape[0], 2))
+    res = _first_impacts_batch(params, x0, grounds, foot0, limits, walker=walker,
+                               policy=policy, options=options)
+    profiling.record_simulated(res.flow_time)
+    return res
 
 
 def _recorded(result: Rollout) -> Rollout:

@@ -92,36 +92,63 @@ class Strides:
         return simulate.SimOptions(dt=self.dt, max_step_time=self.seconds, max_impacts=1,
                                    stop_after=1, early_exit=True)
 
-    def _piece(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
-        """One padded piece of at most ``chunk`` rows: its columns of :class:`StrideBatch`."""
-        rows = x.shape[0]
-        size = 1 if rows == 1 else self.chunk  # one stride (settling) is not padded
-        take = np.concatenate([np.arange(rows), np.full(size - rows, rows - 1)])
+    def _pieces(self, piece: Callable[..., tuple], *arrays: np.ndarray) -> list[np.ndarray]:
+        """``piece`` on every ``chunk`` rows of ``arrays`` (padded with copies of the last
+        row to ``chunk``, except a single row), on ``threads`` threads; its columns."""
+        def padded(cut: slice) -> tuple:
+            rows = arrays[0][cut].shape[0]
+            size = 1 if rows == 1 else self.chunk  # one stride (settling) is not padded
+            take = np.concatenate([np.arange(rows), np.full(size - rows, rows - 1)])
+            return tuple(np.asarray(c)[:rows] for c in piece(*(a[cut][take] for a in arrays)))
+
+        cuts = [slice(s, s + self.chunk) for s in range(0, arrays[0].shape[0], self.chunk)]
+        if self.threads > 1 and len(cuts) > 1:
+            with ThreadPoolExecutor(min(self.threads, len(cuts))) as pool:
+                out = list(pool.map(padded, cuts))
+        else:
+            out = [padded(c) for c in cuts]
+        return [np.concatenate(c) for c in zip(*out, strict=True)]
+
+    def _strides(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
         res = simulate.rollout_batch(
-            self.walker, self.policy, self.params, jnp.asarray(x[take]),
-            ground=terrain_mod.Terrain(jnp.asarray(xs[take]), jnp.asarray(ys[take])),
+            self.walker, self.policy, self.params, jnp.asarray(x),
+            ground=terrain_mod.Terrain(jnp.asarray(xs), jnp.asarray(ys)),
             seconds=self.seconds + 2 * self.dt, options=self.options, batch_ground=True)
-        code = np.asarray(res.outcome)[:rows]
-        hit = np.asarray(res.n_impacts)[:rows] >= 1
-        ok = hit & (code == base.RUNNING)
-        code = np.where(~hit & (code == base.RUNNING), base.NO_IMPACT, code)
-        xp = np.asarray(res.impacts.x_post[:, 0])[:rows]
-        return (np.where(ok[:, None], xp, np.nan), ok, code,
-                np.where(ok, np.asarray(res.impacts.foot[:, 0, 0])[:rows], 0.0),
-                np.where(ok, np.asarray(res.impacts.time[:, 0])[:rows], 0.0))
+        return (res.outcome, res.n_impacts, res.impacts.x_post[:, 0],
+                res.impacts.foot[:, 0, 0], res.impacts.time[:, 0])
+
+    def _first_impacts(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
+        res = simulate.first_impacts(
+            self.walker, self.policy, self.params, jnp.asarray(x),
+            grounds=terrain_mod.Terrain(jnp.asarray(xs), jnp.asarray(ys)),
+            seconds=self.seconds + 2 * self.dt, options=self.options)
+        return res.outcome, res.n_impacts, res.x_post, res.foot[..., 0], res.time
 
     def __call__(self, x: np.ndarray, ground: Any) -> StrideBatch:
         """One stride from every row of ``x`` (B, n) on the matching ground (B, K)."""
-        x = np.asarray(x, dtype=float)
         xs, ys = (np.asarray(a, dtype=float) for a in ground)
-        cuts = [slice(s, s + self.chunk) for s in range(0, x.shape[0], self.chunk)]
-        if self.threads > 1 and len(cuts) > 1:
-            with ThreadPoolExecutor(min(self.threads, len(cuts))) as pool:
-                out = list(pool.map(lambda c: self._piece(x[c], xs[c], ys[c]), cuts))
-        else:
-            out = [self._piece(x[c], xs[c], ys[c]) for c in cuts]
-        cols = [np.concatenate(c) for c in zip(*out, strict=True)]
-        return StrideBatch(*cols)
+        return _stride_batch(*self._pieces(self._strides, np.asarray(x, dtype=float), xs, ys))
+
+    def on_grounds(self, x: np.ndarray, grounds: Any) -> StrideBatch:
+        """One stride from every row of ``x`` (C, n) on each of its grounds (C, G, K):
+        arrays (C, G, ...). The numbers of :meth:`__call__` on every (row, ground) pair,
+        for one integrated flow per row (:func:`manifold_control.simulate.first_impacts`);
+        ``chunk`` counts rows of ``x``."""
+        xs, ys = (np.asarray(a, dtype=float) for a in grounds)
+        return _stride_batch(*self._pieces(self._first_impacts, np.asarray(x, dtype=float),
+                                           xs, ys))
+
+
+def _stride_batch(code: np.ndarray, n_impacts: np.ndarray, x_post: np.ndarray,
+                  foot: np.ndarray, time_: np.ndarray) -> StrideBatch:
+    """:class:`StrideBatch` of a stride's outcome, impact count, post-impact state, new
+    stance foot (x) and impact time: NaN/0 where the stride failed, ``no_impact`` where
+    the walker kept walking without a heel strike."""
+    hit = n_impacts >= 1
+    ok = hit & (code == base.RUNNING)
+    code = np.where(~hit & (code == base.RUNNING), base.NO_IMPACT, code)
+    return StrideBatch(np.where(ok[..., None], x_post, np.nan), ok, code,
+                       np.where(ok, foot, 0.0), np.where(ok, time_, 0.0))
 
 
 #: a manifold controller at least this large (PEs x (n + 1) x m gains) strides in
@@ -457,6 +484,9 @@ class Mesh:
             if self.sim_s > 0 else None})}
 
 
+#: ``step(x, before, after, at)``: one stride from every mesh point of ``x`` (C, n) on each
+#: of its bins' grounds (``before``, ``after``, ``at``: (C, M)); a :class:`StrideBatch` of
+#: arrays (C, M, ...)
 MeshStepFn = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], StrideBatch]
 
 
@@ -530,18 +560,17 @@ def grow_mesh(step: MeshStepFn, x0: np.ndarray, bins: TerrainBins, *, spacing: f
         while done < pts.shape[0]:
             rounds += 1
             new = np.arange(done, pts.shape[0])
-            pairs_i = np.repeat(new, m)
-            pairs_j = np.tile(np.arange(m), new.size)
-            lv = lvl[pairs_i]
-            live = bins.prob[lv, pairs_j] > 0
+            lv_new = lvl[new]
             ts = time.perf_counter()
-            res = step(pts[pairs_i[live]], bins.before[lv[live], pairs_j[live]],
-                       bins.after[lv[live], pairs_j[live]], bins.at[lv[live], pairs_j[live]])
+            res = step(pts[new], bins.before[lv_new], bins.after[lv_new], bins.at[lv_new])
             sim_s += time.perf_counter() - ts
-            xs = np.full((pairs_i.size, pts.shape[1]), np.nan)
-            ok = np.zeros(pairs_i.size, bool)
-            dx = np.zeros(pairs_i.size)
-            xs[live], ok[live], dx[live] = res.x, res.ok, res.dx
+            # (point, bin) pairs, point-major; bins of zero probability (padding) are dropped
+            live = (bins.prob[lv_new] > 0).ravel()
+            lv = np.repeat(lv_new, m)
+            pairs_j = np.tile(np.arange(m), new.size)
+            ok = res.ok.ravel() & live
+            xs = np.where(ok[:, None], res.x.reshape(ok.size, -1), np.nan)
+            dx = np.where(ok, res.dx.ravel(), 0.0)
             beyond = bins.beyond[lv, pairs_j]
             nxt = np.where(dx > bins.at[lv, pairs_j], beyond, lv)
             land_x = np.concatenate([land_x, xs.reshape(new.size, m, -1)])
@@ -602,7 +631,7 @@ def mesh(strides: Strides, x0: Any, model: st.Model, *, bins: int = 20,
     table = terrain_bins(model, bins)
 
     def step(x, before, after, at):
-        return strides(x, st.stride_ground(before, after, after, at, at + 1.0))
+        return strides.on_grounds(x, st.stride_ground(before, after, after, at, at + 1.0))
 
     return grow_mesh(step, np.asarray(x0, float), table, spacing=spacing, scale=scale,
                      max_cells=max_cells, progress=progress)

@@ -29,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 from jax import Array, custom_batching
+from jax.custom_derivatives import SymbolicZero
 from jax.typing import ArrayLike
 
 from manifold_control import _jax  # noqa: F401  (float64 before any array is made)
@@ -367,8 +368,10 @@ def action_prepared(prepared: Prepared, x: Array) -> Array:
     parameters (``N (n + 1) m`` products and their kernels, redone at every call of
     :func:`action` inside a simulation loop), about 1.7x faster for a batch of 16
     states of a 1650-PE compass composite. Its value equals :func:`action`'s to
-    round-off (the sums run in another order: ~1e-14 relative); its derivatives, in ``x``
-    and ``prepared.params``, are :func:`action`'s.
+    round-off (the sums run in another order: ~1e-14 relative). Its derivatives are
+    :func:`action`'s: in ``prepared.params`` by the same formula, in ``x`` alone (the
+    impact location of every simulation) from the prepared terms, equal to round-off and
+    about 5x cheaper for a 1,650-PE composite.
 
     Args:
         prepared: from :func:`prepare`.
@@ -384,11 +387,49 @@ def action_prepared(prepared: Prepared, x: Array) -> Array:
     return (w @ prepared.bias + y @ mixed) / jnp.sum(w)
 
 
-@action_prepared.defjvp
+def _state_tangent(prepared: Prepared, x: Array, x_dot: Array, u: Array) -> Array:
+    """``du/dx . x_dot`` of :func:`action_prepared` (``u``) from the prepared terms: with
+    ``a = w / sum(w)`` and ``d log w_i = y_dot . (2 sigma z_i)`` (``y_dot = M x_dot``),
+    ``du = sum_i a_i (d log w_i) (mu_i - u) + y_dot^T sum_i a_i G_i[1:]`` (eqs. 1-3):
+    the same matrix products as the action, about twice its cost."""
+    y = x * prepared.params.scale - prepared.ref
+    y_dot = x_dot * prepared.params.scale
+    log_w = y @ prepared.weight_slopes + prepared.offsets
+    w = jnp.exp(log_w - jnp.max(log_w))
+    total = jnp.sum(w)
+    mixed = (w @ prepared.slopes).reshape(y.shape[0], -1)
+    w_dot = w * (y_dot @ prepared.weight_slopes)
+    mixed_dot = (w_dot @ prepared.slopes).reshape(y.shape[0], -1)
+    return (w_dot @ prepared.bias + y @ mixed_dot + y_dot @ mixed - u * jnp.sum(w_dot)) / total
+
+
+def _is_zero(tangent: Any) -> bool:
+    return all(isinstance(t, SymbolicZero) for t in jax.tree_util.tree_leaves(
+        tangent, is_leaf=lambda t: isinstance(t, SymbolicZero)))
+
+
+def _instantiate(tangent: Any, primal: Any) -> Any:
+    return jax.tree_util.tree_map(
+        lambda t, p: jnp.zeros_like(p) if isinstance(t, SymbolicZero) else t, tangent, primal,
+        is_leaf=lambda t: isinstance(t, SymbolicZero))
+
+
 def _action_prepared_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
+    """Tangents in ``x`` alone (a simulation's impact location, any state Jacobian) from
+    the prepared terms (:func:`_state_tangent`); any tangent in the parameters through
+    :func:`_action_by_centers`, as :func:`action`'s."""
     (prepared, x), (prepared_dot, x_dot) = primals, tangents
-    _, tangent = jax.jvp(_action_by_centers, (prepared.params, x), (prepared_dot.params, x_dot))
-    return action_prepared(prepared, x), tangent
+    u = action_prepared(prepared, x)
+    if _is_zero(prepared_dot):
+        if isinstance(x_dot, SymbolicZero):
+            return u, jnp.zeros_like(u)
+        return u, _state_tangent(prepared, x, x_dot, u)
+    _, tangent = jax.jvp(_action_by_centers, (prepared.params, x),
+                         (_instantiate(prepared_dot, prepared).params, _instantiate(x_dot, x)))
+    return u, tangent
+
+
+action_prepared.defjvp(_action_prepared_jvp, symbolic_zeros=True)
 
 
 def _prepared_policy(params: ManifoldParams) -> tuple[Callable[[Any, Array], Array], Prepared]:
