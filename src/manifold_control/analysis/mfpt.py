@@ -92,16 +92,17 @@ class Strides:
         return simulate.SimOptions(dt=self.dt, max_step_time=self.seconds, max_impacts=1,
                                    stop_after=1, early_exit=True)
 
-    def _pieces(self, piece: Callable[..., tuple], *arrays: np.ndarray) -> list[np.ndarray]:
+    def _pieces(self, piece: Callable[..., tuple], chunk: int,
+                *arrays: np.ndarray) -> list[np.ndarray]:
         """``piece`` on every ``chunk`` rows of ``arrays`` (padded with copies of the last
         row to ``chunk``, except a single row), on ``threads`` threads; its columns."""
         def padded(cut: slice) -> tuple:
             rows = arrays[0][cut].shape[0]
-            size = 1 if rows == 1 else self.chunk  # one stride (settling) is not padded
+            size = 1 if rows == 1 else chunk  # one stride (settling) is not padded
             take = np.concatenate([np.arange(rows), np.full(size - rows, rows - 1)])
             return tuple(np.asarray(c)[:rows] for c in piece(*(a[cut][take] for a in arrays)))
 
-        cuts = [slice(s, s + self.chunk) for s in range(0, arrays[0].shape[0], self.chunk)]
+        cuts = [slice(s, s + chunk) for s in range(0, arrays[0].shape[0], chunk)]
         if self.threads > 1 and len(cuts) > 1:
             with ThreadPoolExecutor(min(self.threads, len(cuts))) as pool:
                 out = list(pool.map(padded, cuts))
@@ -127,16 +128,19 @@ class Strides:
     def __call__(self, x: np.ndarray, ground: Any) -> StrideBatch:
         """One stride from every row of ``x`` (B, n) on the matching ground (B, K)."""
         xs, ys = (np.asarray(a, dtype=float) for a in ground)
-        return _stride_batch(*self._pieces(self._strides, np.asarray(x, dtype=float), xs, ys))
+        return _stride_batch(*self._pieces(self._strides, self.chunk,
+                                           np.asarray(x, dtype=float), xs, ys))
 
     def on_grounds(self, x: np.ndarray, grounds: Any) -> StrideBatch:
         """One stride from every row of ``x`` (C, n) on each of its grounds (C, G, K):
         arrays (C, G, ...). The numbers of :meth:`__call__` on every (row, ground) pair,
         for one integrated flow per row (:func:`manifold_control.simulate.first_impacts`);
-        ``chunk`` counts rows of ``x``."""
+        a piece holds ``chunk`` rows of ``x``, fewer where their (row, ground) pairs
+        would exceed :data:`MAX_PAIRS`."""
         xs, ys = (np.asarray(a, dtype=float) for a in grounds)
-        return _stride_batch(*self._pieces(self._first_impacts, np.asarray(x, dtype=float),
-                                           xs, ys))
+        chunk = max(1, min(self.chunk, MAX_PAIRS // xs.shape[1]))
+        return _stride_batch(*self._pieces(self._first_impacts, chunk,
+                                           np.asarray(x, dtype=float), xs, ys))
 
 
 def _stride_batch(code: np.ndarray, n_impacts: np.ndarray, x_post: np.ndarray,
@@ -151,6 +155,11 @@ def _stride_batch(code: np.ndarray, n_impacts: np.ndarray, x_post: np.ndarray,
                        np.where(ok, foot, 0.0), np.where(ok, time_, 0.0))
 
 
+#: (row, ground) pairs of one piece of :meth:`Strides.on_grounds`, as many as the former
+#: default pieces of one stride per row. With two threads, pieces of 1,600 pairs (64
+#: passive-walker points x 25 bins of the ``walk`` terrain) hung in XLA's CPU runtime,
+#: both executions waiting, while 832 and fewer ran (not understood; one thread ran)
+MAX_PAIRS = 256
 #: a manifold controller at least this large (PEs x (n + 1) x m gains) strides in
 #: pieces of :data:`SMALL_CHUNK` rows, any other controller in :data:`CHUNK`
 LARGE_CONTROLLER = 4000
