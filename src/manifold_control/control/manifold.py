@@ -380,24 +380,28 @@ def action_prepared(prepared: Prepared, x: Array) -> Array:
     Returns:
         (m,) action.
     """
+    return _prepared_mixture(prepared, x)[0]
+
+
+def _prepared_mixture(prepared: Prepared, x: Array) -> tuple[Array, tuple]:
+    """:func:`action_prepared`'s ``u``, and the terms its state tangent reuses:
+    ``y = M x - r``, the shifted weights ``w``, their sum and the mixed slopes."""
     y = x * prepared.params.scale - prepared.ref
     log_w = y @ prepared.weight_slopes + prepared.offsets
     w = jnp.exp(log_w - jnp.max(log_w))  # u is invariant to the shift
-    mixed = (w @ prepared.slopes).reshape(y.shape[0], -1)
-    return (w @ prepared.bias + y @ mixed) / jnp.sum(w)
-
-
-def _state_tangent(prepared: Prepared, x: Array, x_dot: Array, u: Array) -> Array:
-    """``du/dx . x_dot`` of :func:`action_prepared` (``u``) from the prepared terms: with
-    ``a = w / sum(w)`` and ``d log w_i = y_dot . (2 sigma z_i)`` (``y_dot = M x_dot``),
-    ``du = sum_i a_i (d log w_i) (mu_i - u) + y_dot^T sum_i a_i G_i[1:]`` (eqs. 1-3):
-    the same matrix products as the action, about twice its cost."""
-    y = x * prepared.params.scale - prepared.ref
-    y_dot = x_dot * prepared.params.scale
-    log_w = y @ prepared.weight_slopes + prepared.offsets
-    w = jnp.exp(log_w - jnp.max(log_w))
     total = jnp.sum(w)
     mixed = (w @ prepared.slopes).reshape(y.shape[0], -1)
+    return (w @ prepared.bias + y @ mixed) / total, (y, w, total, mixed)
+
+
+def _state_tangent(prepared: Prepared, x_dot: Array, u: Array, terms: tuple) -> Array:
+    """``du/dx . x_dot`` of :func:`action_prepared` (``u``, ``terms`` from
+    :func:`_prepared_mixture`) from the prepared terms: with ``a = w / sum(w)`` and
+    ``d log w_i = y_dot . (2 sigma z_i)`` (``y_dot = M x_dot``),
+    ``du = sum_i a_i (d log w_i) (mu_i - u) + y_dot^T sum_i a_i G_i[1:]`` (eqs. 1-3):
+    the same matrix products as the action."""
+    y, w, total, mixed = terms
+    y_dot = x_dot * prepared.params.scale
     w_dot = w * (y_dot @ prepared.weight_slopes)
     mixed_dot = (w_dot @ prepared.slopes).reshape(y.shape[0], -1)
     return (w_dot @ prepared.bias + y @ mixed_dot + y_dot @ mixed - u * jnp.sum(w_dot)) / total
@@ -419,11 +423,11 @@ def _action_prepared_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]
     the prepared terms (:func:`_state_tangent`); any tangent in the parameters through
     :func:`_action_by_centers`, as :func:`action`'s."""
     (prepared, x), (prepared_dot, x_dot) = primals, tangents
-    u = action_prepared(prepared, x)
+    u, terms = _prepared_mixture(prepared, x)
     if _is_zero(prepared_dot):
         if isinstance(x_dot, SymbolicZero):
             return u, jnp.zeros_like(u)
-        return u, _state_tangent(prepared, x, x_dot, u)
+        return u, _state_tangent(prepared, x_dot, u, terms)
     _, tangent = jax.jvp(_action_by_centers, (prepared.params, x),
                          (_instantiate(prepared_dot, prepared).params, _instantiate(x_dot, x)))
     return u, tangent
