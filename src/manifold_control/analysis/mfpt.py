@@ -20,7 +20,9 @@ walking machines", IJRR 28(8), 2009). Two estimators:
 
 Both estimators step the walker one stride at a time through :class:`Strides`, a batched
 call of :func:`manifold_control.simulate.rollout_batch` over grounds of the shape of
-:func:`manifold_control.stochastic_terrain.stride_ground` (stance foot at the origin).
+:func:`manifold_control.stochastic_terrain.stride_ground` (stance foot at the origin);
+the mesh's rounds use :meth:`Strides.on_grounds`, one integrated flow per mesh point for
+all its bins (:func:`manifold_control.simulate.first_impacts`).
 """
 
 from __future__ import annotations
