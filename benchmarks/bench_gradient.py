@@ -19,13 +19,11 @@ rollout, ...), so a change of load on a shared machine affects every method alik
 ratios stay meaningful; the best run is the least disturbed one.
 
 Controllers. RABBIT: a ring of 400 PEs fitted (:func:`manifold_control.control.ring.
-build_ring`) to an HZD gait on flat ground -- the shipped gait
-(:func:`manifold_control.experiments.rabbit_gait.default_controller`) if there is one, otherwise
-the hand-made posture sequence of :mod:`manifold_control.experiments.rabbit_gait`
-completed by hybrid invariance (see :func:`checks.rabbit_gait`). The PEs lie on that
-gait's recorded stride; whether the fitted ring keeps walking for the whole 2 s does not
-change the cost (the simulator runs its fixed number of steps either way), and the
-outcome is printed. Compass gait: the 75-PE ring of the passive gait on a -0.05 slope
+build_ring`) to an HZD gait on flat ground, the shipped gait
+(:func:`manifold_control.control.hzd.default_controller`, :func:`checks.rabbit_gait`).
+The PEs lie on that gait's recorded stride; whether the fitted ring keeps walking for the
+whole 2 s does not change the cost (the simulator runs its fixed number of steps either
+way), and the outcome is printed. Compass gait: the 75-PE ring of the passive gait on a -0.05 slope
 with N(0, 0.05^2) added to the gains (:func:`checks.compass_problem`).
 
 Run ``python benchmarks/bench_gradient.py [--models rabbit,compass] [--json PATH]``.

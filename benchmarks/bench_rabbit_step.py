@@ -5,7 +5,7 @@ Run: ``PYTHONPATH=src python benchmarks/bench_rabbit_step.py [--seconds 10] [--b
 
 Controllers:
 
-* **HZD**: the shipped gait (:func:`manifold_control.experiments.rabbit_gait.default_controller`),
+* **HZD**: the shipped gait (:func:`manifold_control.control.hzd.default_controller`),
   ``--seconds`` on flat ground from its fixed point;
 * **manifold ring**: ``--ring-pe`` PEs fitted to that gait
   (:func:`manifold_control.learning.checks.rabbit_problem`, the controller whose
@@ -36,8 +36,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from manifold_control import simulate, terrain  # noqa: E402
-from manifold_control.control import manifold  # noqa: E402
-from manifold_control.experiments import rabbit_gait  # noqa: E402
+from manifold_control.control import hzd, manifold  # noqa: E402
+from manifold_control.walkers.rabbit import Rabbit  # noqa: E402
 
 
 def best_of(fn, repeats: int) -> tuple[object, float, float]:
@@ -94,7 +94,7 @@ def main() -> None:
     ap.add_argument("--ring-seconds", type=float, default=2.0, help="ring rollout length (s)")
     args = ap.parse_args()
     opts = simulate.SimOptions(early_exit=True, max_impacts=4)
-    walker, policy, params, x0 = rabbit_gait.default_controller()
+    walker, policy, params, x0 = hzd.default_controller(Rabbit())
     r = measure(walker, policy, params, x0, seconds=args.seconds, batch=args.batch,
                 repeats=args.repeats, opts=opts)
     report(f"RABBIT + HZD, {args.seconds:g} s on flat ground, dt {opts.dt:g} s", r, args.batch)

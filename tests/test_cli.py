@@ -134,6 +134,16 @@ def test_rabbit_gait_json_keys():
     assert abs(d["speed"] - 0.75) < 0.05
 
 
+def test_gait_of_every_walker_with_a_design(tmp_path):
+    """``gait --model M`` reports the shipped gait of each walker with a gait design; the
+    figure and the GIF are written for one that is not RABBIT."""
+    assert run_json("gait", "--model", "rabbit") == run_json("rabbit-gait")
+    png, gif = tmp_path / "g.png", tmp_path / "g.gif"
+    d = run_json("gait", "--model", "threelink", "--figure", str(png), "--gif", str(gif))
+    assert d["stable"] is True and d["peak_torque"] <= 50 and abs(d["speed"] - 1.0) < 0.01
+    assert png.stat().st_size > 1000 and gif.read_bytes()[:3] == b"GIF"
+
+
 def test_walk_hzd_on_flat_ground(tmp_path):
     flat = tmp_path / "flat.json"
     flat.write_text(json.dumps({"tiles": [{"length": 2.0, "incline": 0.0}], "runup": 0.5}))

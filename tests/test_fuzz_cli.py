@@ -23,7 +23,7 @@ from hypothesis import strategies as st
 
 from manifold_control import cli, simulate, walkers
 from manifold_control.analysis import limit_cycle, margins
-from manifold_control.control import files
+from manifold_control.control import files, gait_design
 from manifold_control.control import manifold as mf
 from manifold_control.errors import InputError
 from manifold_control.experiments import (
@@ -31,10 +31,10 @@ from manifold_control.experiments import (
     checks,
     compass,
     rabbit,
-    rabbit_gait,
     threelink,
     walking,
 )
+from manifold_control.viz import gait as gait_viz
 
 FUZZ = settings(max_examples=60, deadline=timedelta(seconds=5), derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture,
@@ -55,8 +55,8 @@ def _stub(*args, **kwargs):
 WORK = [(simulate, "rollout"), (simulate, "rollout_batch"), (simulate, "compiled_rollout"),
         (walking, "walk"), (margins, "margins"), (limit_cycle, "continue_to"),
         (limit_cycle, "sweep"), (compass, "run"), (rabbit, "run"),
-        (rabbit_gait, "design_gait"), (rabbit_gait, "gait_report"),
-        (rabbit_gait, "gait_figure"), (rabbit_gait, "gait_gif"), (checks, "gradcheck"),
+        (gait_design, "design_gait"), (gait_design, "gait_report"),
+        (gait_viz, "gait_figure"), (gait_viz, "gait_gif"), (checks, "gradcheck"),
         (threelink, "run"), (backends, "open_backend")]
 
 
@@ -123,6 +123,7 @@ COMMANDS = {
                                                         "--workers", "--bootstrap-seed",
                                                         "--batch"],
     ("rabbit-gait",): ["--design", "--seed", "--maxiter", "--figure", "--gif"],
+    ("gait",): ["--model", "--design", "--seed", "--maxiter", "--figure", "--gif"],
     ("gradcheck",): ["--model", "--directions", "--fd-scheme", "--seed"],
     ("terrain", "rough", "--out", "out/t.json"): ["--seed", "--out", "--start", "--extreme",
                                                   "--step", "--profile", "--tiles",

@@ -1,4 +1,5 @@
-"""The HZD controller (control/hzd.py) and the shipped RABBIT gait (experiments/rabbit_gait.py).
+"""The HZD controller (control/hzd.py) and the shipped RABBIT gait (experiments/rabbit_gait.py,
+viz/gait.py).
 
 One recorded three-step walk of the shipped gait (the module fixture ``walk``) is
 compiled once and shared by the orbit, constraint, figure and animation tests.
@@ -14,8 +15,9 @@ import numpy as np
 import pytest
 
 import manifold_control  # noqa: F401  (float64 before jax)
-from manifold_control.control import hzd
+from manifold_control.control import gait_design, hzd
 from manifold_control.experiments import rabbit_gait
+from manifold_control.viz import gait as gait_viz
 from manifold_control.walkers.rabbit import Rabbit
 
 STEPS = 3
@@ -23,13 +25,14 @@ STEPS = 3
 
 @pytest.fixture(scope="module")
 def gait():
-    return rabbit_gait.default_controller()
+    return hzd.default_controller(Rabbit())
 
 
 @pytest.fixture(scope="module")
 def walk():
     """Recorded closed loop from the shipped fixed point: (walker, policy, params, rollout)."""
-    return rabbit_gait.walk_gait(STEPS)
+    walker, policy, params, x0 = hzd.default_controller(Rabbit())
+    return walker, policy, params, gait_design.walk_steps(policy, params, x0, STEPS)
 
 
 def _before_end(res):
@@ -229,7 +232,7 @@ def test_orbit_is_stable(walk):
     assert stored["stable"] and max(stored["multipliers"]) < 1.0
     x_star = np.asarray(res.x0)
     bumped = x_star + np.array([0, 0, 0, 0, 0, 0.1, -0.1, 0.1, 0.1, -0.1])
-    *_, perturbed = rabbit_gait.walk_gait(STEPS, x0=bumped)
+    perturbed = gait_design.walk_steps(walk[1], params, bumped, STEPS)
     errors = np.abs(np.asarray(perturbed.impacts.x_post[:STEPS]) - x_star).max(axis=1)
     assert np.all(np.diff(errors) < 0.0) and errors[-1] < 0.5 * errors[0]
 
@@ -248,8 +251,8 @@ def test_gait_respects_torque_and_friction_limits(walk, along):
 
 
 def test_gait_report_has_the_contract_keys():
-    report = rabbit_gait.gait_report()
-    for key in rabbit_gait.REPORT_KEYS:
+    report = gait_design.gait_report(rabbit_gait.SPEC, Rabbit())
+    for key in gait_design.REPORT_KEYS:
         assert key in report
     assert report["stable"] is True
     assert report["multipliers"] == sorted(report["multipliers"], reverse=True)
@@ -267,7 +270,7 @@ def test_load_gait_validates(tmp_path):
 
 def test_figure_and_gif_are_written(walk, tmp_path):
     png, gif = tmp_path / "gait.png", tmp_path / "gait.gif"
-    rabbit_gait.gait_figure(png, steps=STEPS)
-    rabbit_gait.gait_gif(gif, steps=STEPS)
+    gait_viz.gait_figure(Rabbit(), png, steps=STEPS)
+    gait_viz.gait_gif(Rabbit(), gif, steps=STEPS)
     assert png.stat().st_size > 1000
     assert gif.read_bytes()[:3] == b"GIF"

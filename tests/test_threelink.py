@@ -17,7 +17,7 @@ from manifold_control.walkers.threelink import ThreeLink, ThreeLinkParams
 
 @pytest.fixture(scope="module")
 def gait():
-    return threelink_gait.default_controller()
+    return hzd.default_controller(ThreeLink())
 
 
 def _pre_impact_state() -> jax.Array:

@@ -302,24 +302,30 @@ def cmd_margins(args: argparse.Namespace) -> None:
         f"{d['upper']} (fails at {d['lower_fail']} and {d['upper_fail']})"))
 
 
-def cmd_rabbit_gait(args: argparse.Namespace) -> None:
+def cmd_gait(args: argparse.Namespace) -> None:
     for option in ("design", "figure", "gif"):
         v.check_output_file(getattr(args, option), f"--{option}")
-    from manifold_control.experiments import rabbit_gait
+    from manifold_control import walkers
+    from manifold_control.control import gait_design, hzd
+    from manifold_control.experiments import registry
+    from manifold_control.viz import gait as gait_viz
 
+    spec, walker = registry.gait_spec(args.model), walkers.get(args.model)
     if args.design:
-        data = rabbit_gait.design_gait(seed=args.seed, maxiter=args.maxiter, path=args.design)
-        data = {k: data[k] for k in rabbit_gait.REPORT_KEYS} | {"written": args.design}
+        policy = hzd.HZDPolicy(walker, torque_limit=spec.torque_limit)
+        data = gait_design.design_gait(spec, policy, args.seed, args.maxiter, path=args.design)
+        data = {k: data[k] for k in gait_design.REPORT_KEYS} | {"written": args.design}
     else:
-        data = rabbit_gait.gait_report(measure=args.measure)
+        data = gait_design.gait_report(spec, walker, measure=args.measure)
     if args.figure:
-        rabbit_gait.gait_figure(args.figure)
+        gait_viz.gait_figure(walker, args.figure)
     if args.gif:
-        rabbit_gait.gait_gif(args.gif)
+        gait_viz.gait_gif(walker, args.gif)
     _emit(args, data, lambda d: (
-        f"HZD gait: speed {d['speed']:.3f} m/s, step {d['step_length']:.3f} m, period "
-        f"{d['period']:.3f} s, J {d['cost']:.1f}, peak torque {d['peak_torque']:.1f} N m, "
-        f"|multipliers| max {d['multipliers'][0]:.3f} ({'stable' if d['stable'] else 'unstable'})"))
+        f"HZD gait of {args.model}: speed {d['speed']:.3f} m/s, step {d['step_length']:.3f} m, "
+        f"period {d['period']:.3f} s, J {d['cost']:.1f}, peak torque {d['peak_torque']:.1f} "
+        f"N m, |multipliers| max {d['multipliers'][0]:.3f} "
+        f"({'stable' if d['stable'] else 'unstable'})"))
 
 
 def cmd_gradcheck(args: argparse.Namespace) -> None:
@@ -588,15 +594,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run directory (default: runs/baseline-ALGO-MODEL-seedN)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    p = add("rabbit-gait", cmd_rabbit_gait, "the designed HZD walking gait of RABBIT")
-    p.add_argument("--measure", action="store_true",
-                   help="re-measure with the simulator instead of reading the shipped numbers")
-    p.add_argument("--design", metavar="PATH",
-                   help="rerun the gait optimization and write the gait file to PATH")
-    p.add_argument("--seed", type=v.seed, default=0)
-    p.add_argument("--maxiter", type=v.count(1, 100_000, "an iteration count"), default=200)
-    p.add_argument("--figure", help="write a figure of the gait (PNG)")
-    p.add_argument("--gif", help="write an animated GIF of the gait")
+    gait = add("gait", cmd_gait, "a walker's designed HZD walking gait (shipped with the "
+               "package)")
+    gait.add_argument("--model", choices=tuple(registry.GAITS), default="rabbit")
+    alias = add("rabbit-gait", cmd_gait, "the designed HZD walking gait of RABBIT (gait "
+                "--model rabbit)")
+    alias.set_defaults(model="rabbit")
+    for p in (gait, alias):
+        p.add_argument("--measure", action="store_true",
+                       help="re-measure with the simulator instead of reading the shipped "
+                            "numbers")
+        p.add_argument("--design", metavar="PATH",
+                       help="rerun the gait optimization and write the gait file to PATH")
+        p.add_argument("--seed", type=v.seed, default=0)
+        p.add_argument("--maxiter", type=v.count(1, 100_000, "an iteration count"),
+                       default=200)
+        p.add_argument("--figure", help="write a figure of the gait (PNG)")
+        p.add_argument("--gif", help="write an animated GIF of the gait")
 
     p = add("gradcheck", cmd_gradcheck,
             "compare the pathwise policy gradient with finite differences")

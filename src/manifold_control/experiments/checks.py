@@ -45,27 +45,13 @@ def compass_problem(*, n_pe: int = 30, gain_std: float = 0.05, seed: int = 0,
 
 
 def rabbit_gait() -> tuple[Any, Any, Any, np.ndarray, str]:
-    """(walker, policy, params, x0, name) of a RABBIT HZD gait on flat ground.
-
-    The shipped gait (:func:`manifold_control.experiments.rabbit_gait.default_controller`) when it
-    exists; otherwise the hand-made posture sequence of
-    :func:`manifold_control.experiments.rabbit_gait.hand_made_free` completed by hybrid
-    invariance (:func:`hzd.complete_alpha`), started at the post-impact state of its
-    zero-dynamics orbit (a stable walk of period ~0.9 s).
-    """
+    """(walker, policy, params, x0, name) of RABBIT's shipped HZD gait on flat ground
+    (:func:`manifold_control.control.hzd.default_controller`)."""
     from manifold_control.control import hzd
-    from manifold_control.experiments import rabbit_gait as gait
+    from manifold_control.walkers.rabbit import Rabbit
 
-    try:
-        walker, policy, params, x0 = gait.default_controller()
-        return walker, policy, params, np.asarray(x0), "the shipped HZD gait"
-    except FileNotFoundError:
-        from manifold_control.experiments.rabbit_gait import hand_made_free
-
-        policy = gait.make_policy()
-        params = hzd.complete_alpha(policy.walker, jnp.asarray(hand_made_free(policy.walker)))
-        x0 = np.asarray(hzd.zero_dynamics(policy, params).x[0])
-        return policy.walker, policy, params, x0, "the hand-made HZD gait (no shipped gait)"
+    walker, policy, params, x0 = hzd.default_controller(Rabbit())
+    return walker, policy, params, np.asarray(x0), "the shipped HZD gait"
 
 
 #: ring options for RABBIT (beyond n_pe and dt): twice the default regression samples,

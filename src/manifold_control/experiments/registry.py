@@ -11,6 +11,9 @@ choices from these tables, so a new walker, controller or experiment is one entr
   ``trial_terrains(config)`` gives the terrains the RL baseline walks too.
 * A **built-in controller** is a name (``passive``, ``hzd``) with a loader per walker that
   returns ``(walker, policy, params, start state)``, and the incline it was made for.
+* A **gait** is a walker's HZD gait design: a module whose ``SPEC`` is its
+  :class:`~manifold_control.control.gait_design.GaitSpec` (the ``gait`` command; the
+  walker's shipped gait file is its result, and the ``hzd`` built-in walks it).
 """
 
 from __future__ import annotations
@@ -61,6 +64,19 @@ def build_config(name: str, *, quick: bool = False, seed: int = 0,
     return spec.configure(config, **given)
 
 
+GAITS: dict[str, str] = {
+    "rabbit": "manifold_control.experiments.rabbit_gait",
+    "threelink": "manifold_control.experiments.threelink_gait",
+}
+
+
+def gait_spec(model: str) -> Any:
+    """The :class:`~manifold_control.control.gait_design.GaitSpec` of walker ``model``."""
+    if model not in GAITS:
+        raise InputError(f"no gait design for {model!r} (choose from {', '.join(GAITS)})")
+    return importlib.import_module(GAITS[model]).SPEC
+
+
 def _passive(model: str):
     walker = walkers.get(model)
     return walker, simulate.ZeroPolicy(walker.n_control), None, walker.default_state()
@@ -87,8 +103,7 @@ BUILTINS: dict[str, Builtin] = {
                        {name: _passive for name in walkers.names()},
                        {"compass": -0.05}, "compass"),
     "hzd": Builtin("the hybrid-zero-dynamics controller of the shipped gait",
-                   {"rabbit": _hzd, "threelink": _hzd}, {"rabbit": 0.0, "threelink": 0.0},
-                   "rabbit"),
+                   dict.fromkeys(GAITS, _hzd), dict.fromkeys(GAITS, 0.0), "rabbit"),
 }
 
 

@@ -15,15 +15,14 @@ Koditschek, IEEE TAC 2003) from the spec :data:`SPEC`:
 * the torso's lean |q_torso| ≤ :data:`MAX_TORSO_LEAN`;
 
 started from a hand-made posture sequence (:func:`hand_made_free`). The result is
-shipped as ``manifold_control/data/threelink_gait.json``; :func:`default_controller`
-loads it.
+shipped as ``manifold_control/data/threelink_gait.json``
+(:func:`manifold_control.control.hzd.default_controller` loads it); ``manifold-control
+gait --model threelink --design PATH`` reruns the design.
 """
 
 from __future__ import annotations
 
 import math
-import os
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -86,29 +85,3 @@ SPEC = gait_design.GaitSpec(
     clearance_from=CLEARANCE_FROM,
     posture=_posture,
 )
-
-
-def make_policy(walker: ThreeLink | None = None, **options: Any) -> hzd.HZDPolicy:
-    """The three-link biped's HZD controller (default: PD, saturation at :data:`TORQUE_LIMIT`)."""
-    return hzd.HZDPolicy(ThreeLink() if walker is None else walker,
-                         **{"torque_limit": TORQUE_LIMIT, **options})  # fmt: skip
-
-
-def default_controller(
-    path: Any = None,
-) -> tuple[ThreeLink, hzd.HZDPolicy, hzd.HZDParams, np.ndarray]:
-    """(walker, policy, params, x0) of the shipped gait (:func:`hzd.default_controller`);
-    x0 is its post-impact fixed point on flat ground."""
-    return hzd.default_controller(ThreeLink(), path)
-
-
-def gait_report(path: Any = None, *, measure: bool = False) -> dict:
-    """The shipped gait's numbers (:func:`gait_design.gait_report`)."""
-    return gait_design.gait_report(SPEC, ThreeLink(), path, measure=measure)
-
-
-def design_gait(
-    seed: int = 0, maxiter: int = 200, *, path: str | os.PathLike | None = None
-) -> dict:
-    """Rerun the design (:func:`gait_design.design_gait` with :data:`SPEC`)."""
-    return gait_design.design_gait(SPEC, make_policy(), seed, maxiter, path=path)
