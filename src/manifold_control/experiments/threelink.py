@@ -1,6 +1,6 @@
 """Manifold control of the three-link biped with a torso: ``reproduce threelink``.
 
-The RABBIT protocol (:mod:`manifold_control.experiments.rabbit`) on a third walker
+The RABBIT protocol (:mod:`manifold_control.experiments.hzd_shaping`) on a third walker
 (:mod:`manifold_control.walkers.threelink`), shaped both ways:
 
 1. The initial ring fitted to the HZD controller of the shipped three-link gait
@@ -22,11 +22,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from manifold_control.control import ring as ring_mod
-from manifold_control.experiments import engine, rabbit
+from manifold_control.experiments import engine, hzd_shaping
 
 
 @dataclass(frozen=True)
-class ThreeLinkTrialConfig(rabbit.RabbitTrialConfig):
+class ThreeLinkTrialConfig(hzd_shaping.HzdTrials):
     """Rough terrains 0 -> high -> low -> 0 within the HZD controller's reach and beyond."""
 
     first_seed: int = 4000
@@ -37,7 +37,7 @@ class ThreeLinkTrialConfig(rabbit.RabbitTrialConfig):
 
 
 @dataclass(frozen=True)
-class ThreeLinkConfig(rabbit.RabbitConfig):
+class ThreeLinkConfig(hzd_shaping.HzdConfig):
     """Every parameter of the three-link experiment (the RABBIT protocol's fields)."""
 
     ring: ring_mod.RingOptions = ring_mod.RingOptions(
@@ -69,8 +69,8 @@ class ThreeLinkConfig(rabbit.RabbitConfig):
                                         max_length=0.5, validation=1))
 
 
-class ThreeLinkExperiment(rabbit.RabbitExperiment):
-    """The three-link spec: RABBIT's, with a second (downhill) shaping branch."""
+class ThreeLinkExperiment(hzd_shaping.HzdExperiment):
+    """The three-link spec: RABBIT's protocol, with a second (downhill) shaping branch."""
 
     walker_name, title, config_class = "threelink", "three-link biped", ThreeLinkConfig
     projections = ((0, 3, "stance hip: q_st vs dq_st"), (2, 5, "torso: q_torso vs dq_torso"))
@@ -81,8 +81,6 @@ class ThreeLinkExperiment(rabbit.RabbitExperiment):
                               retries=0, meta={"branch": "up"}),
                 engine.Branch("down", 2, cfg.down_step, cfg.down_iterations, "shaping down",
                               retries=0, meta={"branch": "down"})]
-
-    ring_name = engine.Experiment.ring_name
 
     def summary(self, res):
         out = super().summary(res)
