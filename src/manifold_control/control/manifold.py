@@ -476,6 +476,16 @@ def action_state_jacobian(params: ManifoldParams, x: Array) -> Array:
 # --- host-side construction -------------------------------------------------------------
 
 
+def pad_rows(rows: ArrayLike, minimum: int = 32) -> np.ndarray:
+    """``rows`` (K, ...) with its last row repeated up to the next power of two (at least
+    ``minimum``): evaluations of sets of states whose size changes from ring to ring
+    (a recorded stride's length) share one compiled program per size bucket. A maximum
+    over the rows, or the first K rows of a row-wise map, is unchanged."""
+    rows = np.asarray(rows, dtype=np.float64)
+    size = max(minimum, 1 << max(0, int(rows.shape[0]) - 1).bit_length())
+    return np.concatenate([rows, np.repeat(rows[-1:], size - rows.shape[0], axis=0)])
+
+
 @jax.jit
 def _max_share_jit(params: ManifoldParams, states: Array) -> Array:
     return jnp.max(jax.vmap(activation, in_axes=(None, 0))(params, states))
@@ -491,7 +501,7 @@ def max_share(params: ManifoldParams, states: ArrayLike) -> float:
     Returns:
         ``max_k max_i a_i(x_k)``, with ``a_i`` the normalized activation.
     """
-    return float(_max_share_jit(params, jnp.asarray(states, dtype=jnp.float64)))
+    return float(_max_share_jit(params, jnp.asarray(pad_rows(states))))
 
 
 def choose_sigma(
@@ -521,7 +531,7 @@ def choose_sigma(
     if not 1.0 / n_pe < max_share < 1.0:
         raise ValueError(f"max_share must lie in (1/N, 1) = ({1.0 / n_pe:.3g}, 1), got {max_share}")
     zeros = np.zeros((n_pe, c.shape[1] + 1, 1))
-    states = jnp.asarray(ring_states, dtype=jnp.float64)
+    states = jnp.asarray(pad_rows(ring_states))
 
     def share(log_sigma: float) -> float:
         p = make_params(c, zeros, scale, math.exp(log_sigma))

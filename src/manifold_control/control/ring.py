@@ -15,6 +15,7 @@ until it is most active again".
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -196,18 +197,36 @@ def taylor_gains(policy: simulate.Policy, params: Any, centers: np.ndarray,
     Returns:
         (N, n+1, m) gains.
     """
-    c = jnp.asarray(centers, jnp.float64)
-    u0 = jax.vmap(lambda x: policy(params, x))(c)
-    jac = jax.vmap(jax.jacfwd(lambda x: policy(params, x)))(c)  # (N, m, n)
-    slopes = jnp.swapaxes(jac, 1, 2) / jnp.asarray(scale)[None, :, None]
-    return np.asarray(jnp.concatenate([u0[:, None, :], slopes], axis=1))
+    c = manifold.pad_rows(centers)
+    u0, jac = _taylor_terms(policy, params, jnp.asarray(c))  # (N, m), (N, m, n)
+    n = np.asarray(centers).shape[0]
+    slopes = np.swapaxes(np.asarray(jac)[:n], 1, 2) / np.asarray(scale)[None, :, None]
+    return np.concatenate([np.asarray(u0)[:n, None, :], slopes], axis=1)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _taylor_terms(policy: simulate.Policy, params: Any, c: jax.Array):
+    return (jax.vmap(lambda x: policy(params, x))(c),
+            jax.vmap(jax.jacfwd(lambda x: policy(params, x)))(c))
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _actions_jit(policy: simulate.Policy, params: Any, xs: jax.Array) -> jax.Array:
+    return jax.vmap(lambda x: policy(params, x))(xs)
+
+
+def actions(policy: simulate.Policy, params: Any, xs: Any) -> np.ndarray:
+    """``policy(params, x)`` at every row of ``xs`` (K, n) -> (K, m), by one compiled
+    program per policy, parameter shapes and row bucket (:func:`manifold.pad_rows`)."""
+    k = np.asarray(xs).shape[0]
+    return np.asarray(_actions_jit(policy, params, jnp.asarray(manifold.pad_rows(xs))))[:k]
 
 
 def _sample_error(policy, params, ring_params, xs) -> float:
-    u_ring = jax.vmap(lambda x: manifold.action(ring_params, x))(jnp.asarray(xs))
-    u_ref = jax.vmap(lambda x: policy(params, x))(jnp.asarray(xs))
-    ref = float(jnp.sqrt(jnp.mean(u_ref**2)))
-    err = float(jnp.sqrt(jnp.mean((u_ring - u_ref) ** 2)))
+    u_ring = actions(manifold.action, ring_params, xs)
+    u_ref = actions(policy, params, xs)
+    ref = float(np.sqrt(np.mean(u_ref**2)))
+    err = float(np.sqrt(np.mean((u_ring - u_ref) ** 2)))
     return err / ref if ref > 0 else err
 
 
@@ -222,14 +241,13 @@ def _fit(walker, policy, params, cycle, scale, sigma, options, rng, iteration, i
         ring_params = manifold.make_params(centers, gains, scale, sigma)
         fit = {"rel_rms": _sample_error(policy, params, ring_params, xs)}
     else:
-        targets = np.asarray(jax.vmap(lambda x: policy(params, x))(jnp.asarray(xs)))
+        targets = actions(policy, params, xs)
         gains, fit = manifold.fit_gains(centers, scale, sigma, xs, targets, ridge=options.ridge)
         ring_params = manifold.make_params(centers, gains, scale, sigma)
-    on_cycle = jnp.asarray(cycle.states)
-    u_ring = jax.vmap(lambda x: manifold.action(ring_params, x))(on_cycle)
-    u_ref = jax.vmap(lambda x: policy(params, x))(on_cycle)
-    err = np.asarray(u_ring - u_ref)
-    ref_rms = float(np.sqrt(np.mean(np.asarray(u_ref) ** 2)))
+    on_cycle = cycle.states
+    u_ref = actions(policy, params, on_cycle)
+    err = actions(manifold.action, ring_params, on_cycle) - u_ref
+    ref_rms = float(np.sqrt(np.mean(u_ref**2)))
     report = {
         f"{label}_rms": float(np.sqrt(np.mean(err**2))),
         f"{label}_max_abs": float(np.max(np.abs(err))),

@@ -543,6 +543,8 @@ class Experiment(rundir.RunDir):
         walk = walking.walk(self.walker, comp.policy, comp.params, comp.x0, showcase,
                             dt=cfg.dt, name="composite")
         grounds = self.trial_terrains(self.config)
+        # every kind padded alike: one compiled program per controller shape
+        width = max(len(g.tiles) for kinds in grounds.values() for g in kinds) + 2
         base, alias = self.baseline(), self.baseline_alias(singles)
         controllers = [comp] + ([] if alias else [base]) + [
             Controller.of_ring(name, ring) for name, ring in singles]
@@ -550,7 +552,7 @@ class Experiment(rundir.RunDir):
         with self.bar(len(jobs), "rough-terrain trials") as bar:
             done = self.map(lambda job: walking.walk_many(
                 self.walker, job[1].policy, job[1].params, job[1].x0, grounds[job[0]],
-                dt=cfg.dt), jobs, bar)
+                dt=cfg.dt, breakpoints=width), jobs, bar)
         results = {(kind, c.name): r for (kind, c), r in zip(jobs, done, strict=True)}
         data = {"showcase": {"seed": cfg.trials.showcase_seed, **walk.summary()},
                 "terrains": self.terrains_info()}

@@ -221,13 +221,16 @@ def walk_named(name: str, terrain_path: str, *, seconds: float | None = None,
 
 def walk_many(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
               grounds: list[terrain_mod.TileTerrain], *,
-              dt: float = simulate.SimOptions().dt) -> dict:
+              dt: float = simulate.SimOptions().dt, breakpoints: int = 0) -> dict:
     """Blind walks from ``x0`` over many tile terrains at once (``vmap`` over terrains).
 
     Returns ``{"success_rate", "outcomes": {name: count}, "n"}``; a walk succeeds when
     its stance foot reaches the end of its terrain within :func:`default_seconds`.
+    ``breakpoints``: pad the terrains to at least this many (:func:`terrain.pad`), so
+    that sets of terrains of different lengths share one compiled program.
     """
     stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
+    stacked = terrain_mod.pad(stacked, max(breakpoints, int(stacked.xs.shape[-1])))
     seconds = max(default_seconds(g) for g in grounds)
     opts = simulate.SimOptions(dt=dt, max_impacts=2, early_exit=True)
     x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float64), (len(grounds), walker.n_state))
