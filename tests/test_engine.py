@@ -57,6 +57,26 @@ def test_options_reach_nested_fields_and_others_are_refused():
         registry.build_config("rabbit", options={"batch": 2})
 
 
+def test_the_paper_protocol_is_the_papers_stated_settings():
+    """``--protocol paper``: the compass run with the paper's 10 downhill iterations and
+    one start state per candidate, everything else as the default; RABBIT's defaults are
+    the paper's; the three-link experiment has none; it takes no other option."""
+    paper = registry.build_config("compass", seed=4, options={"protocol": "paper"})
+    ours = registry.build_config("compass", seed=4, options={"protocol": "default"})
+    assert (paper.down_iterations, paper.search.starts) == (10, 1)
+    assert (ours.down_iterations, ours.search.starts) == (12, 3)
+    assert paper == dataclasses.replace(ours, down_iterations=10,
+                                        search=dataclasses.replace(ours.search, starts=1))
+    assert registry.build_config("rabbit", seed=2, options={"protocol": "paper"}) == \
+        registry.build_config("rabbit", seed=2)
+    with pytest.raises(InputError, match="no paper protocol"):
+        registry.build_config("threelink", options={"protocol": "paper"})
+    with pytest.raises(InputError, match="does not combine with --quick"):
+        registry.build_config("compass", quick=True, options={"protocol": "paper"})
+    with pytest.raises(InputError, match="does not combine with --anchor"):
+        registry.build_config("rabbit", options={"protocol": "paper", "anchor": True})
+
+
 def _spec(policy) -> engine.Experiment:
     """An experiment object with only what baseline_alias reads (no run directory)."""
     exp = object.__new__(compass.CompassExperiment)

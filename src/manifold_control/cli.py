@@ -395,6 +395,8 @@ def cmd_mfpt(args: argparse.Namespace) -> None:
 # --- parser ----------------------------------------------------------------------------------
 def _experiment_options(p: argparse.ArgumentParser) -> None:
     """The experiment options of ``reproduce`` (and ``sweep``, which passes them on)."""
+    from manifold_control.experiments.registry import PROTOCOLS
+
     p.add_argument("--batch", type=v.count(1, MAX_SEARCH_BATCH, "a search batch"), default=0,
                    help="candidates per round of the random search (default 1: the paper's)")
     p.add_argument("--eta-fraction", type=v.bounded(0.0, 1.0, low_open=True,
@@ -406,6 +408,10 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--effort-form", choices=EFFORT_FORMS, default=None,
                    help="RABBIT: eq. 8's effort term: 'torque' (u.u/u_max^2)^3/6, the "
                         "default, or 'printed' (u.u/u_max)^3/6 as typeset")
+    p.add_argument("--protocol", choices=PROTOCOLS, default=None,
+                   help="default: this project's configuration; paper: the paper's protocol "
+                        "where it states one (compass: 10 downhill iterations, one start "
+                        "state per candidate; RABBIT: the defaults)")
     p.add_argument("--anchor", action="store_true",
                    help="RABBIT: compose an anchor ring (HZD on the terrain's lowest "
                         "incline) with the iteration that crosses the most validation "

@@ -21,6 +21,7 @@ their measured effects are in the documentation (``docs/compass.md``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -79,6 +80,15 @@ class CompassConfig:
     trials: TrialConfig = TrialConfig()
     mfpt: engine.MfptConfig = engine.MfptConfig()
     mfpt_std: float = 0.01  #: std of the MFPT table's i.i.d. slopes around start_incline
+
+    @staticmethod
+    def paper() -> CompassConfig:
+        """The paper's protocol where Sec. IV-A states it (``--protocol paper``): 10
+        downhill iterations (to -0.15) and each candidate valued from the ring's start
+        state alone; the choices the paper leaves open keep their defaults (docs)."""
+        base = CompassConfig()
+        return dataclasses.replace(base, down_iterations=10,
+                                   search=dataclasses.replace(base.search, starts=1))
 
     @staticmethod
     def quick() -> CompassConfig:

@@ -40,6 +40,12 @@ class RabbitConfig(hzd_shaping.HzdConfig):
     trials: RabbitTrialConfig = RabbitTrialConfig()
 
     @staticmethod
+    def paper() -> RabbitConfig:
+        """The paper's protocol (``--protocol paper``): the defaults are (the anchor, beyond
+        the paper, is off)."""
+        return RabbitConfig()
+
+    @staticmethod
     def quick() -> RabbitConfig:
         """A small run for tests and demos: 2 iterations, 40 PEs, short horizons, forward
         sensitivities (their compilation is ~6x shorter than reverse mode's: 48 s against

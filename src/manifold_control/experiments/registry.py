@@ -38,8 +38,11 @@ def experiment_names() -> tuple[str, ...]:
     return tuple(EXPERIMENTS)
 
 
-#: ``reproduce`` options that belong to some experiments only (their ``configure``)
-EXPERIMENT_OPTIONS = ("batch", "eta_fraction", "u_max", "effort_form", "anchor")
+#: ``reproduce`` options that belong to some experiments only (their ``configure``), and
+#: ``protocol`` (``paper``: the configuration's ``paper()``, where the paper has the
+#: experiment)
+EXPERIMENT_OPTIONS = ("batch", "eta_fraction", "u_max", "effort_form", "anchor", "protocol")
+PROTOCOLS = ("default", "paper")
 
 
 def experiment(name: str) -> ModuleType:
@@ -53,11 +56,27 @@ def build_config(name: str, *, quick: bool = False, seed: int = 0,
                  options: dict | None = None) -> Any:
     """The configuration of experiment ``name``: its default (or ``quick()``) one with
     ``seed`` and the experiment ``options`` (keys of :data:`EXPERIMENT_OPTIONS`; one that
-    does not apply to this experiment raises :class:`InputError`)."""
+    does not apply to this experiment raises :class:`InputError`). ``protocol="paper"``
+    starts from the configuration's ``paper()`` instead of its defaults."""
     spec = experiment(name).EXPERIMENT
-    config = dataclasses.replace(spec.config_class.quick() if quick else spec.config_class(),
-                                 seed=seed)
     given = {k: v for k, v in (options or {}).items() if v}
+    protocol = given.pop("protocol", "default")
+    if protocol not in PROTOCOLS:
+        raise InputError(f"unknown protocol {protocol!r} (choose from {', '.join(PROTOCOLS)})")
+    if protocol == "paper":
+        if not hasattr(spec.config_class, "paper"):
+            raise InputError(f"reproduce {name} has no paper protocol: the paper has no "
+                             f"{name} experiment")
+        if quick:
+            raise InputError("--protocol paper is the paper's full run; it does not combine "
+                             "with --quick")
+        if given:
+            raise InputError(f"--protocol paper keeps the paper's settings; it does not "
+                             f"combine with --{next(iter(given)).replace('_', '-')}")
+        base = spec.config_class.paper()
+    else:
+        base = spec.config_class.quick() if quick else spec.config_class()
+    config = dataclasses.replace(base, seed=seed)
     for key in given:
         if key not in EXPERIMENT_OPTIONS or key not in spec.options:
             raise InputError(f"--{key.replace('_', '-')} does not apply to reproduce {name}")
