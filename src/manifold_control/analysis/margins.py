@@ -74,23 +74,33 @@ def walk_inclines(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
     return np.asarray(res.outcome)[:count]
 
 
-def _refine(walker, policy, params, x0, ok_phi, bad_phi, rounds, points, seconds, options):
-    """Batched bisection between a passing and a failing incline."""
+def _refine(walker, policy, params, x0, ends, rounds, points, seconds, options):
+    """Batched bisection between passing and failing inclines, every end at once.
+
+    ``ends``: ``[(passing, failing), ...]``; each round walks ``points`` inclines between
+    each end's pair in one batch (both ends of a margin share the batch, and so its
+    compiled program with the grid's where the sizes round to the same power of two).
+    Returns ``[(passing, failing, failing outcome code or None), ...]`` and the walks."""
+    ends = [(ok, bad, None) for ok, bad in ends]
     walks = 0
-    bad_code = None
-    for _ in range(rounds):
-        grid = np.linspace(ok_phi, bad_phi, points + 2)[1:-1]
-        codes = walk_inclines(walker, policy, params, x0, grid, seconds=seconds, options=options)
-        walks += grid.size
-        fails = np.nonzero(codes != base.RUNNING)[0]
-        if fails.size == 0:
-            ok_phi = grid[-1]
-            continue
-        k = fails[0]
-        bad_phi, bad_code = grid[k], int(codes[k])
-        if k > 0:
-            ok_phi = grid[k - 1]
-    return ok_phi, bad_phi, walks, bad_code
+    for _ in range(rounds if ends else 0):
+        grids = [np.linspace(ok, bad, points + 2)[1:-1] for ok, bad, _ in ends]
+        codes = walk_inclines(walker, policy, params, x0, np.concatenate(grids),
+                              seconds=seconds, options=options)
+        walks += codes.size
+        for i, grid in enumerate(grids):
+            ok_phi, bad_phi, bad_code = ends[i]
+            mine = codes[i * points:(i + 1) * points]
+            fails = np.nonzero(mine != base.RUNNING)[0]
+            if fails.size == 0:
+                ok_phi = grid[-1]
+            else:
+                k = fails[0]
+                bad_phi, bad_code = grid[k], int(mine[k])
+                if k > 0:
+                    ok_phi = grid[k - 1]
+            ends[i] = (ok_phi, bad_phi, bad_code)
+    return ends, walks
 
 
 def margins(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any, *,
@@ -101,8 +111,8 @@ def margins(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any, 
 
     A grid of inclines ``center + k * step`` within ``span`` is walked at once; the run of
     successes containing ``center`` is found and each of its ends refined by
-    ``refine_rounds`` batched rounds of ``refine_points`` inclines (final resolution
-    ``step / (refine_points + 1) ** refine_rounds``).
+    ``refine_rounds`` batched rounds of ``refine_points`` inclines, both ends in one batch
+    (final resolution ``step / (refine_points + 1) ** refine_rounds``).
     """
     n_lo = int(np.floor((center - span[0]) / step + 1e-9))
     n_hi = int(np.floor((span[1] - center) / step + 1e-9))
@@ -120,14 +130,14 @@ def margins(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any, 
     hi = c
     while hi < grid.size - 1 and ok[hi + 1]:
         hi += 1
-    result = {}
-    for side, idx, nxt in (("lower", lo, lo - 1), ("upper", hi, hi + 1)):
-        if nxt < 0 or nxt >= grid.size:
-            result[side] = (float(grid[idx]), None, None)
-            continue
-        good, bad, w, code = _refine(walker, policy, params, x0, grid[idx], grid[nxt],
-                                     refine_rounds, refine_points, seconds, options)
-        walks += w
+    sides = (("lower", lo, lo - 1), ("upper", hi, hi + 1))
+    inside = [(side, idx, nxt) for side, idx, nxt in sides if 0 <= nxt < grid.size]
+    refined, w = _refine(walker, policy, params, x0,
+                         [(grid[idx], grid[nxt]) for _, idx, nxt in inside],
+                         refine_rounds, refine_points, seconds, options)
+    walks += w
+    result = {side: (float(grid[idx]), None, None) for side, idx, _ in sides}
+    for (side, _, nxt), (good, bad, code) in zip(inside, refined, strict=True):
         code = int(codes[nxt]) if code is None else code
         result[side] = (float(good), float(bad), base.OUTCOME_NAMES[code])
     return Margins(center, result["lower"][0], result["upper"][0], result["lower"][1],
