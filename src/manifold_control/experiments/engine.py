@@ -544,7 +544,7 @@ class Experiment(rundir.RunDir):
                             dt=cfg.dt, name="composite")
         grounds = self.trial_terrains(self.config)
         # every kind padded alike: one compiled program per controller shape
-        width = max(len(g.tiles) for kinds in grounds.values() for g in kinds) + 2
+        width = max(int(g.to_arrays().xs.shape[-1]) for kinds in grounds.values() for g in kinds)
         base, alias = self.baseline(), self.baseline_alias(singles)
         controllers = [comp] + ([] if alias else [base]) + [
             Controller.of_ring(name, ring) for name, ring in singles]

@@ -75,7 +75,8 @@ class HzdConfig:
     margin_span: tuple[float, float] = (-0.3, 0.3)
     margin_step: float = 0.05  #: grid of the margins (then bisection to 0.05/64)
     margin_refine_rounds: int = 2  #: bisection rounds at each end of the margins
-    margin_refine_points: int = 7  #: inclines walked together in each round
+    #: inclines per end in each bisection round (both ends walk in one batch)
+    margin_refine_points: int = 7
     composite_rings: int = 3  #: the paper's composite: rings chosen from the margins
     #: an optional *anchor* (beyond the paper; ``None``: off): HZD's ring on this incline,
     #: composed with the iteration that crosses the most validation terrains (docs)
