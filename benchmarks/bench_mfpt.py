@@ -72,7 +72,7 @@ def main() -> None:
         policy = _without_prepare(policy)
     strides = mfpt.Strides(walker, policy, params, dt=args.dt, chunk=args.chunk)
     t = time.perf_counter()
-    x, settled = mfpt.settled(strides, x0, mean)  # compiles the single stride
+    x, settled = mfpt.settled(strides, x0, mean)  # compiles the batch of one piece
     compile_s = time.perf_counter() - t
     msh = mfpt.mesh(strides, x, model, bins=args.bins, spacing=args.spacing,
                     max_cells=args.max_cells)

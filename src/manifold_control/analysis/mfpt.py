@@ -69,10 +69,10 @@ class StrideBatch:
 @dataclass(frozen=True)
 class Strides:
     """Batched strides of one controller; batches are cut into pieces of ``chunk`` rows
-    (the last one padded) so that every call reuses one compiled program (a single row,
-    as in :func:`settle`, runs alone in a program of its own), and the pieces
-    run on ``threads`` threads at once (default: one per CPU core; a compiled call runs
-    without Python's lock, so the pieces of one batch use every core).
+    (the last one padded, a single row too, as in :func:`settle`) so that every call
+    reuses one compiled program, and the pieces run on ``threads`` threads at once
+    (default: one per CPU core; a compiled call runs without Python's lock, so the pieces
+    of one batch use every core).
 
     ``chunk`` ``None`` picks :func:`default_chunk`: a piece runs until its slowest stride
     ends, so costly strides go in small pieces."""
@@ -97,11 +97,10 @@ class Strides:
     def _pieces(self, piece: Callable[..., tuple], chunk: int,
                 *arrays: np.ndarray) -> list[np.ndarray]:
         """``piece`` on every ``chunk`` rows of ``arrays`` (padded with copies of the last
-        row to ``chunk``, except a single row), on ``threads`` threads; its columns."""
+        row to ``chunk``), on ``threads`` threads; its columns."""
         def padded(cut: slice) -> tuple:
             rows = arrays[0][cut].shape[0]
-            size = 1 if rows == 1 else chunk  # one stride (settling) is not padded
-            take = np.concatenate([np.arange(rows), np.full(size - rows, rows - 1)])
+            take = np.concatenate([np.arange(rows), np.full(chunk - rows, rows - 1)])
             return tuple(np.asarray(c)[:rows] for c in piece(*(a[cut][take] for a in arrays)))
 
         cuts = [slice(s, s + chunk) for s in range(0, arrays[0].shape[0], chunk)]
@@ -686,11 +685,13 @@ def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh"
              bins: int = 20, spacing: float = 1.0, max_cells: int = 20_000,
              walks: int = 4096, step_cap: int = 10_000, time_budget: float | None = None,
              stride_budget: int | None = None, batch: int = 512, seed: int | None = None,
-             progress: bool = False) -> dict:
+             progress: bool = False, start: tuple[np.ndarray, bool] | None = None) -> dict:
     """One controller's MFPT on ``model`` by ``method`` (``mesh`` or ``montecarlo``),
     from its state settled on the model's mean incline (``settled``: False when a stride
-    of the settling failed and the walks start from ``x0`` itself); a JSON-able dict."""
-    x, ok = settled(strides, x0, start_incline(model))
+    of the settling failed and the walks start from ``x0`` itself); a JSON-able dict.
+    ``start``: that settling's result, :func:`settled` ``(strides, x0, start_incline(model))``,
+    where the caller has it already (several models with one mean)."""
+    x, ok = settled(strides, x0, start_incline(model)) if start is None else start
     t0 = time.perf_counter()
     if method == "mesh":
         out = mesh(strides, x, model, bins=bins, spacing=spacing, max_cells=max_cells,

@@ -27,11 +27,13 @@ and read back on the next run, so an interrupted run resumes where it stopped.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import itertools
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
@@ -589,6 +591,16 @@ class Experiment(rundir.RunDir):
             del everyone[base.name]
 
         parts = [ring for name, ring in singles if name in chosen]
+        starts: dict[tuple[str, float], tuple[np.ndarray, bool]] = {}
+        locks: collections.defaultdict = collections.defaultdict(threading.Lock)
+
+        def settled(name: str, strides: mfpt_mod.Strides, x0: Any, incline: float) -> tuple:
+            """The controller's start settled on ``incline``, once for all its terrains of
+            that mean (the settling strides run in the walks' compiled program)."""
+            with locks[name, incline]:
+                if (name, incline) not in starts:
+                    starts[name, incline] = mfpt_mod.settled(strides, x0, incline)
+            return starts[name, incline]
 
         def estimate(job: tuple) -> dict:
             label, model, name, budget = job
@@ -603,7 +615,8 @@ class Experiment(rundir.RunDir):
                                         strides, x0, model, method="montecarlo",
                                         walks=10**9, step_cap=cfg.step_cap,
                                         stride_budget=budget, batch=cfg.walks_at_once,
-                                        seed=cfg.seed))
+                                        seed=cfg.seed,
+                                        start=settled(name, strides, x0, incline)))
 
         def run(jobs: list[tuple], desc: str) -> dict:
             """Every job's estimate, less its timings (``summary.json`` holds results only:
