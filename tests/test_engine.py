@@ -59,8 +59,9 @@ def test_options_reach_nested_fields_and_others_are_refused():
 
 def test_the_paper_protocol_is_the_papers_stated_settings():
     """``--protocol paper``: the compass run with the paper's 10 downhill iterations and
-    one start state per candidate, everything else as the default; RABBIT's defaults are
-    the paper's; the three-link experiment has none; it takes no other option."""
+    one start state per candidate, everything else as the default; RABBIT's defaults but
+    for the composite, chosen by the margins as in the paper; the three-link experiment
+    has none; it takes no other option."""
     paper = registry.build_config("compass", seed=4, options={"protocol": "paper"})
     ours = registry.build_config("compass", seed=4, options={"protocol": "default"})
     assert (paper.down_iterations, paper.search.starts) == (10, 1)
@@ -68,7 +69,7 @@ def test_the_paper_protocol_is_the_papers_stated_settings():
     assert paper == dataclasses.replace(ours, down_iterations=10,
                                         search=dataclasses.replace(ours.search, starts=1))
     assert registry.build_config("rabbit", seed=2, options={"protocol": "paper"}) == \
-        registry.build_config("rabbit", seed=2)
+        dataclasses.replace(registry.build_config("rabbit", seed=2), composite_choice="cover")
     with pytest.raises(InputError, match="no paper protocol"):
         registry.build_config("threelink", options={"protocol": "paper"})
     with pytest.raises(InputError, match="does not combine with --quick"):
@@ -90,3 +91,31 @@ def test_the_zero_policy_ring_is_the_passive_walker_and_no_other_is():
     assert _spec(simulate.ZeroPolicy(1)).baseline_alias([("ring_start", zero)]) == "ring_start"
     assert _spec(simulate.ZeroPolicy(1)).baseline_alias([("ring_start", some)]) is None
     assert _spec(lambda p, x: x[:1]).baseline_alias([("ring_start", zero)]) is None
+
+
+def test_greedy_choice_grows_while_the_validation_count_rises():
+    crossed = {("a",): 3, ("b",): 5, ("c",): 5, ("b", "a"): 7, ("b", "c"): 6,
+               ("b", "a", "c"): 7}
+    widths = {("b",): 0.1, ("c",): 0.2}  # b and c tie on count: c's wider margins win
+
+    def score(combos):
+        return [(crossed.get(c, 0), widths.get(c, 0.0)) for c in combos]
+
+    assert engine.choose_greedy(["a", "b", "c"], score, 1, 10) == ["c"]
+    crossed[("c", "a")] = 9
+    assert engine.choose_greedy(["a", "b", "c"], score, 3, 10) == ["c", "a"]
+    # no addition crosses more: the set stays at one ring
+    crossed[("c", "a")], crossed[("c", "b")] = 5, 4
+    assert engine.choose_greedy(["a", "b", "c"], score, 3, 10) == ["c"]
+    # a perfect count stops the search, whatever the size allows
+    assert engine.choose_greedy(["a", "b", "c"], score, 3, 5) == ["c"]
+    assert engine.choose_greedy([], score, 3, 5) == []
+
+
+def test_the_composite_choice_is_validated_by_default_and_the_papers_covers():
+    assert rabbit.RabbitConfig().composite_choice == "validated"
+    assert rabbit.RabbitConfig().trials.validation == 30
+    assert rabbit.RabbitConfig.paper().composite_choice == "cover"
+    assert threelink.ThreeLinkConfig().composite_choice == "validated"
+    with pytest.raises(InputError, match="composite_choice"):
+        rabbit.RabbitConfig(composite_choice="best")

@@ -9,8 +9,8 @@ import sys
 
 import pytest
 
-from manifold_control.control import files
-from manifold_control.experiments import engine, rabbit
+from manifold_control.control import files, manifold
+from manifold_control.experiments import engine, rabbit, walking
 
 
 @pytest.fixture(scope="module")
@@ -192,3 +192,38 @@ def test_the_mfpt_terrains_are_the_trials_kind():
         m.validate()
     assert spec.mfpt_sigma_mean() == cfg.start_incline
     assert cfg.mfpt.rings == "chosen" and rabbit.RabbitConfig.quick().mfpt.stride_budget == 0
+
+
+def test_validated_rings_are_the_greedy_choice_on_validation_terrains(quick_run, tmp_path):
+    out, _ = quick_run
+    again = str(tmp_path / "validated")
+    shutil.copytree(os.path.join(out, "rings"), os.path.join(again, "rings"))
+    cfg = rabbit.RabbitConfig.quick()
+    cfg = dataclasses.replace(cfg, composite_choice="validated",
+                              trials=dataclasses.replace(cfg.trials, validation=2))
+    exp = rabbit.RabbitExperiment(again, cfg, progress=False)
+    names = [f"iter_0{k}" for k in range(3)]
+    rings = [(n, exp.load_ring(n)) for n in names]
+    measured = [json.load(open(os.path.join(out, "measurements", f"{n}.json"))) for n in names]
+    with exp:
+        chosen, rule, tested = exp.choose(rings, [], [{}] + measured)
+    assert "validation" in rule and 1 <= len(chosen) <= 2
+    usable = [m["name"] for m in measured if m["margins"]["lower"] is not None]
+    singles = {n: tested[n]["crossed"] for n in usable}
+    assert set(singles) <= set(tested)  # every usable ring was tried alone
+    # the first ring crosses the most validation terrains alone
+    assert any(singles.get(n) == max(singles.values()) for n in chosen)
+    if len(chosen) == 2:  # a second ring only where it crosses more
+        pair = next(k for k in tested if set(k.split("+")) == set(chosen))
+        assert tested[pair]["crossed"] > max(singles.values())
+    # the counts are the composite's walks over the validation terrains, walked anew
+    t = cfg.trials
+    grounds = [t.terrain(t.validation_first_seed + i) for i in range(2)]
+    key = next(k for k in tested if set(k.split("+")) == set(chosen))
+    comp = files.compose([files.load_controller(os.path.join(again, "rings", f"{n}.npz"))
+                          for n in key.split("+")])
+    start = min((r for n, r in rings if n in chosen), key=lambda r: abs(r.incline))
+    stats = walking.walk_many(exp.walker, manifold.action, comp.params, start.start_state,
+                              grounds, dt=cfg.dt)
+    assert stats["outcomes"].get("success", 0) == tested[key]["crossed"]
+    assert os.path.exists(os.path.join(again, "measurements", "validation", f"{key}.json"))

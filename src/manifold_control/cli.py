@@ -411,12 +411,12 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", choices=PROTOCOLS, default=None,
                    help="default: this project's configuration; paper: the paper's protocol "
                         "where it states one (compass: 10 downhill iterations, one start "
-                        "state per candidate; RABBIT: the defaults)")
+                        "state per candidate; RABBIT: the composite chosen by the rings' "
+                        "margins, not on validation terrains)")
     p.add_argument("--anchor", action="store_true",
                    help="RABBIT: compose an anchor ring (HZD on the terrain's lowest "
                         "incline) with the iteration that crosses the most validation "
-                        "terrains, instead of the paper's three iterations chosen from the "
-                        "margins")
+                        "terrains, instead of up to three rings chosen greedily on them")
 
 
 def _seeds(text: str) -> list[int]:

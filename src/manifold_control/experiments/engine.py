@@ -307,9 +307,55 @@ class Experiment(rundir.RunDir):
         if size is None:
             return [name for name, _ in rings], "every ring (Sec. III-C.2)", None
         first = len(measured) - len(rings) - len(extra)  # the baseline's measurement, if any
-        return (choose_composite(measured[first:first + len(rings)], *self.trial_range(), size),
+        ring_measured = measured[first:first + len(rings)]
+        if getattr(cfg, "composite_choice", "cover") == "validated":
+            chosen, tested = self.validated_rings(rings, ring_measured, size)
+            return (chosen, "greedy on the validation terrains: the ring that crosses the "
+                            f"most, then, up to {size} rings, the ring whose addition crosses "
+                            "more (ties: the wider margins together, then the later "
+                            "iterations)", tested)
+        return (choose_composite(ring_measured, *self.trial_range(), size),
                 "the rings whose 10 s margins together cover most of the rough terrain's "
                 "incline range", None)
+
+    def validated_rings(self, rings: list[Named], measured: list[dict], size: int
+                        ) -> tuple[list[str], dict]:
+        """The composite's rings chosen on the validation terrains (beyond the paper):
+        :func:`choose_greedy` with each candidate set's composite walking blind over the
+        trials' ``validation`` terrains of every kind (seeds from
+        ``validation_first_seed``; none is a trial terrain). Rings that fail on their own
+        incline are not candidates. Each set's walks are cached in
+        ``measurements/validation/``."""
+        t = self.config.trials
+        grounds = [t.terrain(t.validation_first_seed + i, kind)
+                   for kind in t.waypoints() for i in range(t.validation)]
+        by_name = dict(rings)
+        margins = {m["name"]: m["margins"] for m in measured}
+        usable = [name for name, _ in rings if margins[name]["lower"] is not None]
+
+        def walk(combo: tuple[str, ...]) -> dict:
+            comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
+                                  for n in combo])
+            start = min((by_name[n] for n in combo), key=lambda r: abs(r.incline)).start_state
+            stats = walking.walk_many(self.walker, manifold.action, comp.params, start,
+                                      grounds, dt=self.config.dt)
+            return {**stats, "crossed": stats["outcomes"].get("success", 0),
+                    "first_seed": t.validation_first_seed}
+
+        def score(combos: list[tuple[str, ...]]) -> list[tuple]:
+            with self.bar(len(combos), f"composite: {len(combos[0])}-ring candidates") as bar:
+                done = self.map(lambda c: self.cached_json(
+                    os.path.join("measurements", "validation", f"{'+'.join(c)}.json"),
+                    lambda: walk(c)), combos, bar)
+            for combo, res in zip(combos, done, strict=True):
+                tested["+".join(combo)] = res
+            return [(res["crossed"],
+                     round(_union((margins[n]["lower"], margins[n]["upper"]) for n in combo),
+                           12),
+                     sum(by_name[n].iteration for n in combo)) for res in done]
+
+        tested: dict[str, dict] = {}
+        return sorted(choose_greedy(usable, score, size, len(grounds))), tested
 
     def composite_job(self, comp: Controller, start: ring_mod.Ring, by_name: dict,
                       chosen: list[str]) -> Job:
@@ -721,6 +767,41 @@ def composite_summary(res: Result) -> dict:
             "multipliers": res.composite_measure.get("multipliers")}
 
 
+def _union(intervals: Any, lo: float = -np.inf, hi: float = np.inf) -> float:
+    """The length of the union of ``[a, b]`` intervals inside ``[lo, hi]``."""
+    total, end = 0.0, -np.inf
+    for a, b in sorted((max(a, lo), min(b, hi)) for a, b in intervals):
+        if b <= a:
+            continue
+        a = max(a, end)
+        if b > a:
+            total += b - a
+            end = b
+    return total
+
+
+def choose_greedy(names: list[str], score: Any, size: int, perfect: float
+                  ) -> list[str]:
+    """Forward selection of at most ``size`` of ``names``.
+
+    ``score(sets)`` gives a comparable score per candidate set (a tuple whose first entry
+    is what a set must raise to grow, for example the terrains it crosses); the set starts
+    as the best single name, and grows by the name whose addition scores highest, as long
+    as that raises the first entry, until ``size`` names or a first entry of ``perfect``.
+    """
+    chosen: tuple[str, ...] = ()
+    best = None
+    while names and len(chosen) < size and (best is None or best[0] < perfect):
+        combos = [chosen + (n,) for n in names if n not in chosen]
+        if not combos:
+            break
+        top_score, top = max(zip(score(combos), combos, strict=True))
+        if best is not None and top_score[0] <= best[0]:
+            break
+        chosen, best = top, top_score
+    return list(chosen)
+
+
 def choose_composite(measured: list[dict], low: float, high: float, size: int) -> list[str]:
     """The ``size`` rings whose margins together cover most of ``[low, high]``.
 
@@ -733,20 +814,9 @@ def choose_composite(measured: list[dict], low: float, high: float, size: int) -
         return []
     size = min(size, len(usable))
 
-    def union(intervals, lo=-np.inf, hi=np.inf):
-        total, end = 0.0, -np.inf
-        for a, b in sorted((max(a, lo), min(b, hi)) for a, b in intervals):
-            if b <= a:
-                continue
-            a = max(a, end)
-            if b > a:
-                total += b - a
-                end = b
-        return total
-
     def score(combo):
         iv = [(m["margins"]["lower"], m["margins"]["upper"]) for m in combo]
-        return (round(union(iv, low, high), 12), round(union(iv), 12),
+        return (round(_union(iv, low, high), 12), round(_union(iv), 12),
                 sum(m["iteration"] for m in combo))
 
     best = max(itertools.combinations(usable, size), key=score)

@@ -6,10 +6,14 @@
    horizon on the previous ring's incline, eta a fraction of |G|, checked by a
    finite-difference probe, then relocation; one uphill branch (a spec may add others).
 3. Margins (Fig. 4), Floquet multipliers and J of HZD, the initial ring, every iteration.
-4. The composite (Fig. 3): the iterations whose margins cover most of the rough
-   terrain's range (:func:`~manifold_control.experiments.engine.choose_composite`), or,
-   with an *anchor* (HZD's ring on the terrain's lowest incline), the anchor plus the
-   iteration that crosses the most validation terrains.
+4. The composite (Fig. 3): by default (beyond the paper) up to ``composite_rings``
+   rings chosen greedily on validation terrains
+   (:meth:`~manifold_control.experiments.engine.Experiment.validated_rings`); with
+   ``composite_choice="cover"`` (the paper's protocol) the iterations whose margins cover
+   most of the rough terrain's range
+   (:func:`~manifold_control.experiments.engine.choose_composite`); with an *anchor*
+   (HZD's ring on the terrain's lowest incline), the anchor plus the iteration that
+   crosses the most validation terrains.
 5. The composite, HZD and every ring walk seeded rough terrains of Fig. 3's kind
    (0 -> ``high`` -> ``low`` -> 0).
 
@@ -25,6 +29,7 @@ from typing import ClassVar
 
 from manifold_control.control import hzd
 from manifold_control.control import ring as ring_mod
+from manifold_control.errors import InputError
 from manifold_control.experiments import engine
 from manifold_control.learning import pathwise, rewards
 
@@ -38,8 +43,8 @@ class HzdTrials(engine.RoughTrials):
     low: float = -0.05
     high: float = 0.15
     #: validation terrains (other seeds than the trials' and the showcase's) on which the
-    #: anchor's partner is chosen
-    validation: int = 5
+    #: composite's rings (or the anchor's partner) are chosen
+    validation: int = 30
     validation_first_seed: int = 1000
 
     def waypoints(self):
@@ -77,7 +82,10 @@ class HzdConfig:
     margin_refine_rounds: int = 2  #: bisection rounds at each end of the margins
     #: inclines per end in each bisection round (both ends walk in one batch)
     margin_refine_points: int = 7
-    composite_rings: int = 3  #: the paper's composite: rings chosen from the margins
+    composite_rings: int = 3  #: the composite's rings (at most, when ``validated``)
+    #: how they are chosen: ``validated`` (beyond the paper: greedy on the validation
+    #: terrains) or ``cover`` (the paper's protocol: the margins covering the trials' range)
+    composite_choice: str = "validated"
     #: an optional *anchor* (beyond the paper; ``None``: off): HZD's ring on this incline,
     #: composed with the iteration that crosses the most validation terrains (docs)
     anchor_incline: float | None = None
@@ -92,6 +100,15 @@ class HzdConfig:
         stride_budget=500, sigmas=(0.01, 0.025, 0.05), sigma_stride_budget=250,
         walks_at_once=16, rings="chosen")
     mfpt_std: float = 0.025  #: std of the MFPT table's i.i.d. slopes around start_incline
+
+
+    def __post_init__(self) -> None:
+        if self.composite_choice not in COMPOSITE_CHOICES:
+            raise InputError(f"composite_choice must be one of {', '.join(COMPOSITE_CHOICES)}, "
+                             f"got {self.composite_choice!r}")
+
+
+COMPOSITE_CHOICES = ("validated", "cover")
 
 
 class HzdExperiment(engine.Experiment):

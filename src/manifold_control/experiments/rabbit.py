@@ -8,8 +8,9 @@ paper's values:
    of eq. 8's value over 2 s on the previous ring's incline, eta = 0.1% of |G|, then
    relocation.
 3. Margins (Fig. 4), Floquet multipliers and J of HZD, the initial ring, every iteration.
-4. The composite (Fig. 3): the three iterations whose margins cover most of the rough
-   terrain's range, or, with an *anchor*, the anchor plus its best partner.
+4. The composite (Fig. 3): up to three iterations chosen greedily on 30 validation
+   terrains (beyond the paper; ``--protocol paper``: the three whose margins cover most
+   of the rough terrain's range), or, with an *anchor*, the anchor plus its best partner.
 5. The composite, HZD and every ring walk 30 seeded rough terrains of Fig. 3's kind.
 
 Every number is a :class:`RabbitConfig` default; the choices the paper leaves open and
@@ -41,9 +42,9 @@ class RabbitConfig(hzd_shaping.HzdConfig):
 
     @staticmethod
     def paper() -> RabbitConfig:
-        """The paper's protocol (``--protocol paper``): the defaults are (the anchor, beyond
-        the paper, is off)."""
-        return RabbitConfig()
+        """The paper's protocol (``--protocol paper``): the defaults, with the composite's
+        rings chosen by their margins (the anchor, beyond the paper, is off)."""
+        return RabbitConfig(composite_choice="cover")
 
     @staticmethod
     def quick() -> RabbitConfig:
@@ -57,6 +58,7 @@ class RabbitConfig(hzd_shaping.HzdConfig):
             iterations=2, horizon=0.7, gradient_method="forward",
             margin_span=(-0.05, 0.05), margin_step=0.05,
             margin_refine_rounds=1, margin_refine_points=3, composite_rings=2,
+            composite_choice="cover",  # the rule of the reference summaries (tests)
             # with an anchor (tests): as many PEs as the rings, to reuse their programs
             anchor_pe=40, partner_candidates=2,
             trials=RabbitTrialConfig(terrains=2, high=0.025, low=-0.025, min_length=0.3,

@@ -8,8 +8,9 @@ The RABBIT protocol (:mod:`manifold_control.experiments.hzd_shaping`) on a third
 2. Shaping by the pathwise gradient (eqs. 6-7) of eq. 8's value, uphill and downhill
    from the initial ring (two branches), then relocation.
 3. Margins, Floquet multipliers and J of HZD and every ring.
-4. The composite: the rings whose margins together cover most of the trial terrains'
-   incline range.
+4. The composite: up to three rings chosen greedily on 30 validation terrains (with
+   ``composite_choice="cover"``: the rings whose margins together cover most of the trial
+   terrains' incline range).
 5. The composite, HZD and every ring walk 30 seeded rough terrains
    (0 -> ``high`` -> ``low`` -> 0 in tiles ``step`` apart).
 
@@ -65,6 +66,7 @@ class ThreeLinkConfig(hzd_shaping.HzdConfig):
             iterations=1, down_iterations=1, horizon=0.7,
             margin_span=(-0.04, 0.04), margin_step=0.04, margin_refine_rounds=1,
             margin_refine_points=3, composite_rings=2,
+            composite_choice="cover",  # the rule of the reference summaries (tests)
             trials=ThreeLinkTrialConfig(terrains=2, high=0.02, low=-0.02, min_length=0.3,
                                         max_length=0.5, validation=1))
 
