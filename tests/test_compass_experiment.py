@@ -254,7 +254,8 @@ def test_quick_run_reproduces_the_reference_summary(quick_run):
     from summaries import differences, reference, without_added
 
     _, summary = quick_run
-    assert differences(without_added(summary), reference("compass")) == []
+    ref = reference("compass")
+    assert differences(without_added(summary, ref), ref) == []
 
 
 def test_a_composite_starts_a_slope_from_its_ring_made_for_it(quick_run):

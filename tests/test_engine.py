@@ -58,8 +58,9 @@ def test_options_reach_nested_fields_and_others_are_refused():
 
 
 def test_the_paper_protocol_is_the_papers_stated_settings():
-    """``--protocol paper``: the compass run with the paper's 10 downhill iterations and
-    one start state per candidate, everything else as the default; RABBIT's defaults but
+    """``--protocol paper``: the compass run with the paper's 10 downhill iterations, one
+    start state per candidate and every ring in the composite, everything else as the
+    default; RABBIT's defaults but
     for the composite, chosen by the margins as in the paper; the three-link experiment
     has none; it takes no other option."""
     paper = registry.build_config("compass", seed=4, options={"protocol": "paper"})
@@ -67,7 +68,8 @@ def test_the_paper_protocol_is_the_papers_stated_settings():
     assert (paper.down_iterations, paper.search.starts) == (10, 1)
     assert (ours.down_iterations, ours.search.starts) == (12, 3)
     assert paper == dataclasses.replace(ours, down_iterations=10,
-                                        search=dataclasses.replace(ours.search, starts=1))
+                                        search=dataclasses.replace(ours.search, starts=1),
+                                        composite_choice="every")
     assert registry.build_config("rabbit", seed=2, options={"protocol": "paper"}) == \
         dataclasses.replace(registry.build_config("rabbit", seed=2), composite_choice="cover")
     with pytest.raises(InputError, match="no paper protocol"):
@@ -119,3 +121,36 @@ def test_the_composite_choice_is_validated_by_default_and_the_papers_covers():
     assert threelink.ThreeLinkConfig().composite_choice == "validated"
     with pytest.raises(InputError, match="composite_choice"):
         rabbit.RabbitConfig(composite_choice="best")
+
+
+def test_pruning_drops_rings_while_the_validation_count_rises():
+    crossed = {("a", "b", "c", "d"): 6, ("b", "c", "d"): 4, ("a", "c", "d"): 9,
+               ("a", "b", "d"): 8, ("a", "b", "c"): 9, ("c", "d"): 10, ("a", "d"): 7,
+               ("a", "c"): 10}
+
+    def score(combos):
+        # ties on the count: the set holding "d" wins (a stand-in for the wider margins)
+        return [(crossed.get(c, 0), "d" in c) for c in combos]
+
+    # dropping b crosses 9 (with d kept over dropping d), then dropping a crosses 10
+    assert engine.choose_pruned(["a", "b", "c", "d"], score, 20) == ["c", "d"]
+    # a perfect count stops it after the first removal
+    assert engine.choose_pruned(["a", "b", "c", "d"], score, 9) == ["a", "c", "d"]
+    # no removal crosses more than every ring: all stay
+    crossed[("a", "b", "c", "d")] = 12
+    assert engine.choose_pruned(["a", "b", "c", "d"], score, 20) == ["a", "b", "c", "d"]
+    assert engine.choose_pruned([], score, 5) == []
+
+
+def test_the_compass_composite_is_pruned_by_default_and_every_ring_in_the_papers():
+    cfg = compass.CompassConfig()
+    assert cfg.composite_choice == "pruned"
+    assert (cfg.trials.validation, cfg.trials.validation_first_seed) == (30, 5000)
+    # the validation seeds are none of the trials' (1000-1049) nor the showcase's
+    trial_seeds = set(range(cfg.trials.first_seed, cfg.trials.first_seed + cfg.trials.terrains))
+    validation = set(range(5000, 5030))
+    assert not validation & (trial_seeds | {cfg.trials.showcase_seed})
+    assert compass.CompassConfig.paper().composite_choice == "every"
+    assert compass.CompassConfig.quick().composite_choice == "every"
+    with pytest.raises(InputError, match="composite_choice"):
+        compass.CompassConfig(composite_choice="validated")

@@ -172,7 +172,8 @@ def test_quick_run_reproduces_the_reference_summary(quick_run):
     from summaries import differences, reference, without_added
 
     _, summary = quick_run
-    assert differences(without_added(summary), reference("rabbit")) == []
+    ref = reference("rabbit")
+    assert differences(without_added(summary, ref), ref) == []
 
 
 def test_the_mfpt_terrains_are_the_trials_kind():

@@ -6,8 +6,10 @@
    both from the initial ring: the stochastic search (eta = 0.1, unit covariance, 3
    adoptions, value = rewards summed over 20 steps), then relocation.
 3. Margins (10 s test) and Floquet multipliers of every ring on its own incline.
-4. The composite of all rings (Sec. III-C.2) walks blind over the paper's rough terrain
-   (0 -> -0.15 -> 0 rad in tiles 0.01 rad apart); beyond the paper, the composite, every
+4. The composite (Sec. III-C.2): every ring, less (beyond the paper) those whose removal
+   crosses more of 30 validation round trips and descents (seeds 5000-5029), pruned one
+   at a time (``--protocol paper``: every ring). It walks blind over the paper's rough
+   terrain (0 -> -0.15 -> 0 rad in tiles 0.01 rad apart); beyond the paper, the composite, every
    ring and the passive walker walk 50 seeded random terrains of that kind, and the 50
    descents (0 -> -0.15) of the same seeds.
 5. Beyond the paper: the MFPT (strides before the first fall, Monte Carlo) of the
@@ -27,6 +29,7 @@ from typing import ClassVar
 
 from manifold_control import simulate
 from manifold_control.control import ring as ring_mod
+from manifold_control.errors import InputError
 from manifold_control.experiments import engine
 from manifold_control.learning import random_search, rewards
 from manifold_control.walkers.compass_gait import CompassGait
@@ -45,6 +48,7 @@ class TrialConfig(engine.RoughTrials):
     first_seed: int = 1000
     extreme: float = -0.15
     descents: bool = True
+    validation_first_seed: int = 5000
 
     def waypoints(self):
         out = {"round_trip": (self.extreme, 0.0), "descent": (self.extreme,)}
@@ -80,15 +84,25 @@ class CompassConfig:
     trials: TrialConfig = TrialConfig()
     mfpt: engine.MfptConfig = engine.MfptConfig()
     mfpt_std: float = 0.01  #: std of the MFPT table's i.i.d. slopes around start_incline
+    #: the composite: ``pruned`` (beyond the paper: every ring, less those whose removal
+    #: crosses more validation terrains) or ``every`` ring (the paper's, Sec. III-C.2)
+    composite_choice: str = "pruned"
+
+    def __post_init__(self) -> None:
+        if self.composite_choice not in ("pruned", "every"):
+            raise InputError(f"composite_choice must be 'pruned' or 'every', got "
+                             f"{self.composite_choice!r}")
 
     @staticmethod
     def paper() -> CompassConfig:
         """The paper's protocol where Sec. IV-A states it (``--protocol paper``): 10
-        downhill iterations (to -0.15) and each candidate valued from the ring's start
-        state alone; the choices the paper leaves open keep their defaults (docs)."""
+        downhill iterations (to -0.15), each candidate valued from the ring's start
+        state alone, and every ring in the composite; the choices the paper leaves open
+        keep their defaults (docs)."""
         base = CompassConfig()
         return dataclasses.replace(base, down_iterations=10,
-                                   search=dataclasses.replace(base.search, starts=1))
+                                   search=dataclasses.replace(base.search, starts=1),
+                                   composite_choice="every")
 
     @staticmethod
     def quick() -> CompassConfig:
@@ -102,7 +116,8 @@ class CompassConfig:
             margin_span=(-0.12, 0.0), margin_step=0.02, margin_refine_points=7,
             trials=TrialConfig(terrains=3, extreme=-0.06),
             mfpt=engine.MfptConfig(stride_budget=96, step_cap=50, walks_at_once=16,
-                                   sigmas=(0.01,), sigma_stride_budget=48))
+                                   sigmas=(0.01,), sigma_stride_budget=48),
+            composite_choice="every")  # the rule of the reference summary (tests)
 
 
 class CompassExperiment(engine.Experiment):
@@ -138,7 +153,7 @@ class CompassExperiment(engine.Experiment):
 
     def composite_job(self, comp, start, by_name, chosen):
         incline = self.config.start_incline
-        nearest = min(by_name.values(), key=lambda ring: abs(ring.incline - incline))
+        nearest = min((by_name[n] for n in chosen), key=lambda ring: abs(ring.incline - incline))
         return engine.Job(engine.Controller("composite", comp.policy, comp.params,
                                             nearest.start_state), incline, {"iteration": 0})
 
@@ -165,7 +180,12 @@ class CompassExperiment(engine.Experiment):
             "covers_paper_range": bool(coverage and coverage[0] <= -0.14
                                        and coverage[1] >= 0.0025),
             "passive_margins": res.measured[0]["margins"],
-            "composite": engine.composite_summary(res) | {"rings": len(res.rings)},
+            "composite": engine.composite_summary(res) | {"rings": len(res.chosen)} | (
+                {} if res.candidates is None else {
+                    "dropped": [n for n, _ in res.rings if n not in res.chosen],
+                    "rule": res.composite.metadata["info"]["choice_rule"],
+                    "validation": {k: c["crossed"] for k, c in res.candidates.items()},
+                    "validation_terrains": res.candidates[next(iter(res.candidates))]["n"]}),
             "rough_terrain_descent_stats": res.trials.get("descent_stats"),
             "branches_stopped": res.stopped}
 

@@ -131,6 +131,10 @@ class RoughTrials:
     step: float = 0.01
     min_length: float = 0.4
     max_length: float = 1.2
+    #: validation terrains of each kind, seeded from ``validation_first_seed`` (apart from
+    #: the trials' and the showcase's seeds), on which a composite can be chosen
+    validation: int = 30
+    validation_first_seed: int = 1000
     #: fields that ``trials.json``'s ``terrains`` records besides ``n``, ``first_seed``, ``step``
     INFO: ClassVar[tuple[str, ...]] = ()
 
@@ -304,11 +308,18 @@ class Experiment(rundir.RunDir):
                     "composite with it crosses the most validation terrains (ties: the later "
                     "iteration)", tested)
         size = getattr(cfg, "composite_rings", None)
-        if size is None:
+        choice = getattr(cfg, "composite_choice", "every" if size is None else "cover")
+        if choice == "every":
             return [name for name, _ in rings], "every ring (Sec. III-C.2)", None
         first = len(measured) - len(rings) - len(extra)  # the baseline's measurement, if any
         ring_measured = measured[first:first + len(rings)]
-        if getattr(cfg, "composite_choice", "cover") == "validated":
+        if choice == "pruned":
+            chosen, tested = self.validated_rings(rings, ring_measured, None)
+            return (chosen, "pruned on the validation terrains: from every ring, the ring "
+                            "whose removal crosses the most of them is dropped, while that "
+                            "crosses more (ties: the wider margins together, then the later "
+                            "iterations)", tested)
+        if choice == "validated":
             chosen, tested = self.validated_rings(rings, ring_measured, size)
             return (chosen, "greedy on the validation terrains: the ring that crosses the "
                             f"most, then, up to {size} rings, the ring whose addition crosses "
@@ -318,20 +329,27 @@ class Experiment(rundir.RunDir):
                 "the rings whose 10 s margins together cover most of the rough terrain's "
                 "incline range", None)
 
-    def validated_rings(self, rings: list[Named], measured: list[dict], size: int
+    def validated_rings(self, rings: list[Named], measured: list[dict], size: int | None
                         ) -> tuple[list[str], dict]:
-        """The composite's rings chosen on the validation terrains (beyond the paper):
-        :func:`choose_greedy` with each candidate set's composite walking blind over the
-        trials' ``validation`` terrains of every kind (seeds from
-        ``validation_first_seed``; none is a trial terrain). Rings that fail on their own
-        incline are not candidates. Each set's walks are cached in
-        ``measurements/validation/``."""
+        """The composite's rings chosen on the validation terrains (beyond the paper): each
+        candidate set's composite walks blind over the trials' ``validation`` terrains of
+        every kind (seeds from ``validation_first_seed``; none is a trial terrain), and
+        the sets are searched by :func:`choose_greedy` (``size`` rings at most, from the
+        rings that walk on their own incline) or, with ``size`` None, by
+        :func:`choose_pruned` (from every ring). Returns the chosen names and every
+        tested set's walks, by label (``a+b`` for a grown set, ``all-a-b`` for a pruned
+        one), each cached in ``measurements/validation/LABEL.json``."""
         t = self.config.trials
         grounds = [t.terrain(t.validation_first_seed + i, kind)
                    for kind in t.waypoints() for i in range(t.validation)]
+        names = [name for name, _ in rings]
         by_name = dict(rings)
         margins = {m["name"]: m["margins"] for m in measured}
-        usable = [name for name, _ in rings if margins[name]["lower"] is not None]
+
+        def label(combo: tuple[str, ...]) -> str:
+            if size is not None:
+                return "+".join(combo)
+            return "-".join(["all", *(n for n in names if n not in combo)])
 
         def walk(combo: tuple[str, ...]) -> dict:
             comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
@@ -340,21 +358,24 @@ class Experiment(rundir.RunDir):
             stats = walking.walk_many(self.walker, manifold.action, comp.params, start,
                                       grounds, dt=self.config.dt)
             return {**stats, "crossed": stats["outcomes"].get("success", 0),
-                    "first_seed": t.validation_first_seed}
+                    "first_seed": t.validation_first_seed, "rings": list(combo)}
 
         def score(combos: list[tuple[str, ...]]) -> list[tuple]:
             with self.bar(len(combos), f"composite: {len(combos[0])}-ring candidates") as bar:
                 done = self.map(lambda c: self.cached_json(
-                    os.path.join("measurements", "validation", f"{'+'.join(c)}.json"),
+                    os.path.join("measurements", "validation", f"{label(c)}.json"),
                     lambda: walk(c)), combos, bar)
             for combo, res in zip(combos, done, strict=True):
-                tested["+".join(combo)] = res
+                tested[label(combo)] = res
             return [(res["crossed"],
-                     round(_union((margins[n]["lower"], margins[n]["upper"]) for n in combo),
-                           12),
+                     round(_union((margins[n]["lower"], margins[n]["upper"]) for n in combo
+                                  if margins[n]["lower"] is not None), 12),
                      sum(by_name[n].iteration for n in combo)) for res in done]
 
         tested: dict[str, dict] = {}
+        if size is None:
+            return sorted(choose_pruned(names, score, len(grounds))), tested
+        usable = [n for n in names if margins[n]["lower"] is not None]
         return sorted(choose_greedy(usable, score, size, len(grounds))), tested
 
     def composite_job(self, comp: Controller, start: ring_mod.Ring, by_name: dict,
@@ -797,6 +818,24 @@ def choose_greedy(names: list[str], score: Any, size: int, perfect: float
             break
         top_score, top = max(zip(score(combos), combos, strict=True))
         if best is not None and top_score[0] <= best[0]:
+            break
+        chosen, best = top, top_score
+    return list(chosen)
+
+
+def choose_pruned(names: list[str], score: Any, perfect: float) -> list[str]:
+    """Backward elimination from every one of ``names``: ``score`` as in
+    :func:`choose_greedy`; the name whose removal scores highest is dropped as long as
+    that raises the first entry, until one name is left or a first entry of ``perfect``.
+    """
+    chosen = tuple(names)
+    if not chosen:
+        return []
+    best = score([chosen])[0]
+    while len(chosen) > 1 and best[0] < perfect:
+        combos = [tuple(x for x in chosen if x != n) for n in chosen]
+        top_score, top = max(zip(score(combos), combos, strict=True))
+        if top_score[0] <= best[0]:
             break
         chosen, best = top, top_score
     return list(chosen)

@@ -42,10 +42,6 @@ class HzdTrials(engine.RoughTrials):
 
     low: float = -0.05
     high: float = 0.15
-    #: validation terrains (other seeds than the trials' and the showcase's) on which the
-    #: composite's rings (or the anchor's partner) are chosen
-    validation: int = 30
-    validation_first_seed: int = 1000
 
     def waypoints(self):
         return {"random": (self.high, self.low, 0.0)}
