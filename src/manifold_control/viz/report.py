@@ -296,6 +296,8 @@ def headline(summary: dict, trials: dict | None = None) -> list[Claim]:
     if isinstance(comp, dict) and comp.get("n_pe") is not None:
         rings = comp.get("rings")
         what = ", ".join(map(str, rings)) if isinstance(rings, list) else f"{rings} rings"
+        if comp.get("dropped"):
+            what += f" (dropped on validation terrains: {', '.join(comp['dropped'])})"
         rows.append(Claim("composite", paper.get("composite", "the union of the rings"),
                           f"{what} ({comp['n_pe']} PEs)", "composite.n_pe", comp["n_pe"]))
     show = summary.get("rough_terrain")
