@@ -352,13 +352,8 @@ class Experiment(rundir.RunDir):
             return "-".join(["all", *(n for n in names if n not in combo)])
 
         def walk(combo: tuple[str, ...]) -> dict:
-            comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
-                                  for n in combo])
-            start = min((by_name[n] for n in combo), key=lambda r: abs(r.incline)).start_state
-            stats = walking.walk_many(self.walker, manifold.action, comp.params, start,
-                                      grounds, dt=self.config.dt)
-            return {**stats, "crossed": stats["outcomes"].get("success", 0),
-                    "first_seed": t.validation_first_seed, "rings": list(combo)}
+            return self.walk_composite([(n, by_name[n]) for n in combo], grounds,
+                                       t.validation_first_seed) | {"rings": list(combo)}
 
         def score(combos: list[tuple[str, ...]]) -> list[tuple]:
             with self.bar(len(combos), f"composite: {len(combos[0])}-ring candidates") as bar:
@@ -540,6 +535,19 @@ class Experiment(rundir.RunDir):
                              dt=self.config.dt, floquet=job.floquet,
                              **self.margin_options(job.incline))})
 
+    def walk_composite(self, rings: list[Named], grounds: list[terrain_mod.TileTerrain],
+                       first_seed: int) -> dict:
+        """The composite of ``rings`` (their files) walking blind over ``grounds`` from the
+        start state of its ring trained nearest incline 0: :func:`walking.walk_many`'s
+        statistics, ``crossed`` (the successes) and the terrains' ``first_seed``."""
+        comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
+                              for n, _ in rings])
+        start = min((r for _, r in rings), key=lambda r: abs(r.incline)).start_state
+        stats = walking.walk_many(self.walker, manifold.action, comp.params, start, grounds,
+                                  dt=self.config.dt)
+        return {**stats, "crossed": stats["outcomes"].get("success", 0),
+                "first_seed": first_seed}
+
     def best_partner(self, anchor: Named, candidates: list[Named],
                      grounds: list[terrain_mod.TileTerrain], first_seed: int
                      ) -> tuple[str, dict]:
@@ -550,21 +558,11 @@ class Experiment(rundir.RunDir):
         the most wins, ties going to the later iteration. Each candidate's result is
         cached in ``measurements/partners/``.
         """
-        anchor_file = files.load_controller(self.path("rings", f"{anchor[0]}.npz"))
-
-        def test(name: str, ring: ring_mod.Ring) -> dict:
-            comp = files.compose([anchor_file,
-                                  files.load_controller(self.path("rings", f"{name}.npz"))])
-            start = min([anchor[1], ring], key=lambda r: abs(r.incline)).start_state
-            stats = walking.walk_many(self.walker, manifold.action, comp.params, start,
-                                      grounds, dt=self.config.dt)
-            return {**stats, "crossed": stats["outcomes"].get("success", 0),
-                    "first_seed": first_seed}
-
         with self.bar(len(candidates), "composite candidates") as bar:
             done = self.map(lambda nr: self.cached_json(
                 os.path.join("measurements", "partners", f"{nr[0]}.json"),
-                lambda: test(*nr)), candidates, bar)
+                lambda: self.walk_composite([anchor, nr], grounds, first_seed)),
+                candidates, bar)
         tested = {name: res for (name, _), res in zip(candidates, done, strict=True)}
         best = max(candidates, key=lambda nr: (tested[nr[0]]["crossed"], nr[1].iteration))
         return best[0], tested
