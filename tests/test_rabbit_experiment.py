@@ -228,3 +228,6 @@ def test_validated_rings_are_the_greedy_choice_on_validation_terrains(quick_run,
                               grounds, dt=cfg.dt)
     assert stats["outcomes"].get("success", 0) == tested[key]["crossed"]
     assert os.path.exists(os.path.join(again, "measurements", "validation", f"{key}.json"))
+    # a resumed run reads the cached walks back and chooses the same
+    with exp:
+        assert exp.choose(rings, [], [{}] + measured)[0] == chosen

@@ -799,19 +799,13 @@ def _union(intervals: Any, lo: float = -np.inf, hi: float = np.inf) -> float:
     return total
 
 
-def choose_greedy(names: list[str], score: Any, size: int, perfect: float
-                  ) -> list[str]:
-    """Forward selection of at most ``size`` of ``names``.
-
-    ``score(sets)`` gives a comparable score per candidate set (a tuple whose first entry
-    is what a set must raise to grow, for example the terrains it crosses); the set starts
-    as the best single name, and grows by the name whose addition scores highest, as long
-    as that raises the first entry, until ``size`` names or a first entry of ``perfect``.
-    """
-    chosen: tuple[str, ...] = ()
-    best = None
-    while names and len(chosen) < size and (best is None or best[0] < perfect):
-        combos = [chosen + (n,) for n in names if n not in chosen]
+def _climb(start: tuple[str, ...], moves: Any, score: Any, perfect: float) -> list[str]:
+    """Hill climbing over name sets: from ``start`` (its score unknown when empty), take
+    the best-scoring set of ``moves(current)`` while it raises the score's first entry,
+    until no move is left or a first entry of ``perfect``."""
+    chosen, best = start, (score([start])[0] if start else None)
+    while best is None or best[0] < perfect:
+        combos = moves(chosen)
         if not combos:
             break
         top_score, top = max(zip(score(combos), combos, strict=True))
@@ -821,22 +815,26 @@ def choose_greedy(names: list[str], score: Any, size: int, perfect: float
     return list(chosen)
 
 
+def choose_greedy(names: list[str], score: Any, size: int, perfect: float
+                  ) -> list[str]:
+    """Forward selection of at most ``size`` of ``names``.
+
+    ``score(sets)`` gives a comparable score per candidate set (a tuple whose first entry
+    is what a set must raise to grow, for example the terrains it crosses); the set starts
+    as the best single name, and grows by the name whose addition scores highest, as long
+    as that raises the first entry, until ``size`` names or a first entry of ``perfect``.
+    """
+    return _climb((), lambda c: [c + (n,) for n in names if n not in c]
+                  if len(c) < size else [], score, perfect)
+
+
 def choose_pruned(names: list[str], score: Any, perfect: float) -> list[str]:
     """Backward elimination from every one of ``names``: ``score`` as in
     :func:`choose_greedy`; the name whose removal scores highest is dropped as long as
     that raises the first entry, until one name is left or a first entry of ``perfect``.
     """
-    chosen = tuple(names)
-    if not chosen:
-        return []
-    best = score([chosen])[0]
-    while len(chosen) > 1 and best[0] < perfect:
-        combos = [tuple(x for x in chosen if x != n) for n in chosen]
-        top_score, top = max(zip(score(combos), combos, strict=True))
-        if top_score[0] <= best[0]:
-            break
-        chosen, best = top, top_score
-    return list(chosen)
+    return _climb(tuple(names), lambda c: [tuple(x for x in c if x != n) for n in c]
+                  if len(c) > 1 else [], score, perfect)
 
 
 def choose_composite(measured: list[dict], low: float, high: float, size: int) -> list[str]:
