@@ -289,7 +289,10 @@ def valid_pieces(out) -> dict[str, bytes]:
     pieces = {
         "measurements/ring_start.json": {"name": "ring_start", "incline": -0.05,
                                          "margins": {"lower": -0.1, "upper": 0.0}},
-        "measurements/partners/iter_01.json": {"success_rate": 1.0, "outcomes": {}, "n": 1},
+        "measurements/partners/iter_01.json": {"success_rate": 1.0, "outcomes": {}, "n": 1,
+                                               "crossed": [True]},
+        "measurements/validation/all-ring_start.json": {
+            "success_rate": 0.5, "outcomes": {}, "n": 2, "crossed": [True, False]},
         "measurements/mfpt/iid_ring_start.json": {
             "mfpt": 9.1, "ci_low": 8.0, "ci_high": 10.5, "falls": 221, "steps": 2016,
             "walks": 253, "outcomes": {"fall": 221, "budget": 32}, "settled": True},
