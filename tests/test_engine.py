@@ -154,3 +154,12 @@ def test_the_compass_composite_is_pruned_by_default_and_every_ring_in_the_papers
     assert compass.CompassConfig.quick().composite_choice == "every"
     with pytest.raises(InputError, match="composite_choice"):
         compass.CompassConfig(composite_choice="validated")
+
+
+def test_compass_branches_halve_a_failed_step_except_in_the_papers_protocol():
+    experiment = compass.CompassExperiment.__new__(compass.CompassExperiment)
+    for cfg, halvings in ((compass.CompassConfig(), 2), (compass.CompassConfig.paper(), 0)):
+        experiment.config = cfg
+        assert [b.halvings for b in experiment.branches()] == [halvings, halvings]
+    with pytest.raises(InputError, match="step_halvings"):
+        compass.CompassConfig(step_halvings=-1)

@@ -35,3 +35,36 @@ def test_a_stopped_branch_is_recorded_and_not_retried_on_resume(compass, start):
     again = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS,
                           load_stop=lambda: stops[0])
     assert calls == [] and again.stopped == branch.stopped and len(again.rings) == 1
+
+
+def test_a_failed_step_is_halved_and_the_branch_still_reaches_every_incline(compass, start):
+    calls, saved = [], {}
+
+    def improve(ring, incline, k):
+        calls.append(k)
+        # gains that fall on any step longer than 0.006 rad, the passive gait otherwise
+        gains = np.zeros_like(np.asarray(ring.params.gains))
+        if abs(incline - ring.incline) > 0.006:
+            gains[:, 0, :] = 50.0
+        return gains, {}
+
+    class Bar:
+        n = 0
+
+        def update(self, n):
+            self.n += n
+
+    bar = Bar()
+    branch = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS, retries=0,
+                           halvings=1, save=saved.__setitem__, progress=bar)
+    assert branch.stopped is None and bar.n == 2
+    assert np.allclose([r.incline for r in branch.rings], [-0.05, -0.055, -0.06, -0.065, -0.07])
+    assert calls == [1, 1, 2, 3, 3, 4]  # full step, half step; the rest of the step; ...
+    assert [r.report["halvings"] for r in branch.rings[1:]] == [1, 0, 1, 0]
+    calls.clear()
+    again = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS, halvings=1,
+                          load=saved.get)
+    assert calls == [] and [r.incline for r in again.rings] == [r.incline for r in branch.rings]
+    # without halving, the same branch stops at its first iteration
+    assert shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS,
+                         retries=0).stopped.startswith("iteration 1 ")

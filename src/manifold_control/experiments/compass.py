@@ -71,6 +71,9 @@ class CompassConfig:
     down_iterations: int = 12
     up_step: float = 0.005
     up_iterations: int = 10
+    #: beyond the paper: a step the walker cannot settle after is halved up to this many
+    #: times, so the branch goes on instead of stopping (docs)
+    step_halvings: int = 2
     #: ridge 1e-4 keeps neighbouring PEs' gains from cancelling in the composite (docs)
     ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
     #: starts=3: candidates valued from the start state and two perturbed copies (docs)
@@ -92,6 +95,8 @@ class CompassConfig:
         if self.composite_choice not in ("pruned", "every"):
             raise InputError(f"composite_choice must be 'pruned' or 'every', got "
                              f"{self.composite_choice!r}")
+        if self.step_halvings < 0:
+            raise InputError(f"step_halvings must be 0 or more, got {self.step_halvings}")
 
     @staticmethod
     def paper() -> CompassConfig:
@@ -102,7 +107,7 @@ class CompassConfig:
         base = CompassConfig()
         return dataclasses.replace(base, down_iterations=10,
                                    search=dataclasses.replace(base.search, starts=1),
-                                   composite_choice="every")
+                                   composite_choice="every", step_halvings=0)
 
     @staticmethod
     def quick() -> CompassConfig:
@@ -142,9 +147,9 @@ class CompassExperiment(engine.Experiment):
     def branches(self):
         cfg = self.config
         return [engine.Branch("down", 1, cfg.down_step, cfg.down_iterations, "shaping down",
-                              meta={"branch": "down"}),
+                              halvings=cfg.step_halvings, meta={"branch": "down"}),
                 engine.Branch("up", 2, cfg.up_step, cfg.up_iterations, "shaping up",
-                              meta={"branch": "up"})]
+                              halvings=cfg.step_halvings, meta={"branch": "up"})]
 
     def learner(self, branch):
         cfg = self.config

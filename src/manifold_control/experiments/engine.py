@@ -72,7 +72,8 @@ class Controller:
 
 @dataclass(frozen=True)
 class Branch:
-    """One shaping branch: ``iterations`` steps of ``step`` rad from the initial ring."""
+    """One shaping branch: ``iterations`` steps of ``step`` rad from the initial ring (more
+    iterations where a step is halved)."""
 
     name: str  #: names the branch's stop record (``rings/NAME_stopped.json``)
     seed_id: int  #: the learner's seeds of this branch are ``(config.seed, seed_id, k)``
@@ -80,6 +81,7 @@ class Branch:
     iterations: int
     label: str  #: progress bar
     retries: int = 2  #: see :func:`manifold_control.learning.shaping.shape`
+    halvings: int = 0  #: a failed step halved this many times (the same function)
     meta: dict = field(default_factory=dict)  #: written with every ring of the branch
 
 
@@ -575,7 +577,8 @@ class Experiment(rundir.RunDir):
                 self.walker, start[1], inclines, self.learner(b), options=self.config.ring,
                 load=lambda k: self.load_ring(self.ring_name(b, k)),
                 save=lambda k, r: self.save_ring(self.ring_name(b, k), r, **b.meta),
-                progress=bar, retries=b.retries, load_stop=load_stop, save_stop=save_stop)
+                progress=bar, retries=b.retries, halvings=b.halvings, load_stop=load_stop,
+                save_stop=save_stop)
         if result.stopped:
             self.log(f"branch {b.name} stopped: {result.stopped}")
         return ([(self.ring_name(b, k), r) for k, r in enumerate(result.rings) if k > 0],

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import jax.numpy as jnp
+import numpy as np
 
 from manifold_control.control import ring as ring_mod
 from manifold_control.walkers import base
@@ -40,38 +41,69 @@ def shape(walker: base.Walker, start: ring_mod.Ring, inclines: list[float], impr
           load: Callable[[int], ring_mod.Ring | None] = lambda k: None,
           save: Callable[[int, ring_mod.Ring], None] = lambda k, r: None,
           progress: Any = None, first_iteration: int = 1, retries: int = 2,
+          halvings: int = 0,
           load_stop: Callable[[], str | None] = lambda: None,
           save_stop: Callable[[str], None] = lambda why: None) -> Branch:
-    """Run ``len(inclines)`` shaping iterations from ``start``.
+    """Shape from ``start`` through the inclines of ``inclines`` in turn.
 
-    Iteration k (numbered from ``first_iteration``) improves the previous ring on
-    ``inclines[k]`` and relocates the manifold there. When the walker cannot settle on
-    the new incline with the improved gains, the learner goes on from those gains (up to
-    ``retries`` more times); if it still cannot, the branch stops and
-    :attr:`Branch.stopped` says why, and ``save_stop`` is told. A resumed run asks
+    Iteration k (numbered from ``first_iteration``) improves the previous ring on the next
+    incline and relocates the manifold there. When the walker cannot settle on the new
+    incline with the improved gains, the learner goes on from those gains (up to
+    ``retries`` more times). Beyond the paper, with ``halvings`` > 0, a step that still
+    fails is tried again at half its size (a quarter, ... ``halvings`` times): the ring
+    of that iteration lies between the two inclines, and the next iteration aims at the
+    incline again, so every incline of ``inclines`` is still reached (at most
+    ``2**halvings`` iterations each). If the smallest step fails too, the branch stops;
+    :attr:`Branch.stopped` says why and ``save_stop`` is told. A resumed run asks
     ``load_stop`` at the first iteration it has no ring for: a recorded stop ends the
     branch there again without repeating the failed iteration (it is deterministic).
+    ``progress`` advances by one at each incline of ``inclines`` reached.
     """
     branch = Branch([start])
-    for j, incline in enumerate(inclines):
-        k = first_iteration + j
-        done = load(k)
-        if done is None:
-            branch.stopped = load_stop()
-            if branch.stopped is not None:
-                break
-            done, why = _iterate(walker, branch.rings[-1], incline, k, improve, options,
-                                 retries)
+    k = first_iteration
+    for j, target in enumerate(inclines):
+        step = target - (inclines[j - 1] if j else start.incline)
+        while True:
+            prev = branch.rings[-1]
+            done = load(k)
             if done is None:
-                branch.stopped = f"iteration {k} on incline {incline:+.4f}: {why}"
-                save_stop(branch.stopped)
+                branch.stopped = load_stop()
+                if branch.stopped is not None:
+                    return branch
+                done, why = _step(walker, prev, target, step, k, improve, options, retries,
+                                  halvings)
+                if done is None:
+                    branch.stopped = f"iteration {k} on incline {target:+.4f}: {why}"
+                    save_stop(branch.stopped)
+                    return branch
+                save(k, done)
+            branch.rings.append(done)
+            branch.reports.append(done.report)
+            k += 1
+            if abs(done.incline - target) <= 1e-12:
                 break
-            save(k, done)
-        branch.rings.append(done)
-        branch.reports.append(done.report)
         if progress is not None:
             progress.update(1)
     return branch
+
+
+def _step(walker, prev, target, step, k, improve, options, retries, halvings):
+    """Iteration ``k`` towards ``target``: the whole remaining step first, then (on
+    failure) steps of ``step / 2**h`` for h = 1 .. ``halvings``, never past ``target``."""
+    remaining, tried, why = target - prev.incline, [], ""
+    for h in range(halvings + 1):
+        size = min(abs(remaining), abs(step) * 0.5 ** h)
+        if tried and size >= tried[-1]:
+            continue  # the remaining step is already this small (tried)
+        tried.append(size)
+        incline = target if size == abs(remaining) else prev.incline + np.sign(remaining) * size
+        done, why = _iterate(walker, prev, float(incline), k, improve, options, retries)
+        if done is not None:
+            done.report["halvings"] = h
+            return done, ""
+        if h:
+            why = f"{why} (step halved {h} times)"
+    return None, why
 
 
 def _iterate(walker, prev, incline, k, improve, options, retries):
