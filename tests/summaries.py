@@ -20,20 +20,21 @@ ADDED_KEYS = ("mfpt", "mfpt_std", "composite_choice", "step_halvings")
 ADDED_FIGURES = ("mfpt_sigma.png",)
 
 
-#: trial settings some configurations gained after their references were recorded (the
-#: compass trials' validation terrains; RABBIT's reference has them)
-ADDED_TRIAL_KEYS = ("validation", "validation_first_seed")
+#: settings of nested configurations gained after some references were recorded (the
+#: trials' validation terrains, RABBIT's reference has them; the rings' verification)
+ADDED_NESTED_KEYS = {"trials": ("validation", "validation_first_seed"), "ring": ("verify",)}
 
 
 def without_added(summary: dict, reference: dict) -> dict:
     """``summary`` less :data:`ADDED_KEYS` (top level and config), the
-    :data:`ADDED_TRIAL_KEYS` that ``reference`` lacks and :data:`ADDED_FIGURES`: the part
+    :data:`ADDED_NESTED_KEYS` that ``reference`` lacks and :data:`ADDED_FIGURES`: the part
     a reference recorded before them can be compared to."""
     out = {k: v for k, v in summary.items() if k not in ADDED_KEYS}
     out["config"] = {k: v for k, v in summary["config"].items() if k not in ADDED_KEYS}
-    had = reference["config"]["trials"]
-    out["config"]["trials"] = {k: v for k, v in out["config"]["trials"].items()
-                               if k in had or k not in ADDED_TRIAL_KEYS}
+    for part, added in ADDED_NESTED_KEYS.items():
+        had = reference["config"].get(part, {})
+        out["config"][part] = {k: v for k, v in out["config"][part].items()
+                               if k in had or k not in added}
     out["figures"] = [f for f in summary["figures"] if f not in ADDED_FIGURES]
     return out
 

@@ -173,3 +173,27 @@ def test_relocation_can_refuse_a_period_doubled_gait(compass, passive_ring):
     assert loose.report["cycle_convergence"] > 1e-2
     settled = ring_mod.relocate(compass, passive_ring, zero, incline=PHI, options=strict)
     assert settled.report["cycle_convergence"] <= 1e-3
+
+
+def test_verification_refuses_a_relocated_ring_that_falls_on_its_own_incline(
+        compass, passive_ring, monkeypatch):
+    zero = passive_ring.params.gains
+    checked = dataclasses.replace(OPTS, verify=True)
+    # a ring that walks is accepted, and verification changes nothing in it
+    good = ring_mod.relocate(compass, passive_ring, zero, incline=PHI, options=checked)
+    plain = ring_mod.relocate(compass, passive_ring, zero, incline=PHI, options=OPTS)
+    np.testing.assert_array_equal(good.params.gains, plain.params.gains)
+    # a fit that misses the improved controller (here: a large constant hip torque in
+    # place of the zero policy the gait was recorded with) is refused, and only when asked
+    fit = ring_mod._fit
+
+    def bad_fit(*args):
+        ring = fit(*args)
+        gains = np.zeros_like(np.asarray(ring.params.gains))
+        gains[:, 0, :] = 50.0
+        return dataclasses.replace(ring, params=ring.params._replace(gains=jnp.asarray(gains)))
+
+    monkeypatch.setattr(ring_mod, "_fit", bad_fit)
+    with pytest.raises(ring_mod.RingError, match="does not walk its own incline: .* fall"):
+        ring_mod.relocate(compass, passive_ring, zero, incline=PHI, options=checked)
+    assert ring_mod.relocate(compass, passive_ring, zero, incline=PHI, options=OPTS)

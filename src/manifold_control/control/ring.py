@@ -63,6 +63,11 @@ class RingOptions:
     #: period-doubled or chaotic gait, whose one recorded stride is not its cycle;
     #: ``None``: accept any gait that keeps walking
     max_convergence: float | None = None
+    #: beyond the paper: relocation refuses (:class:`RingError`) a ring that does not
+    #: itself walk its own incline (``settle_strides`` strides from its start state). The
+    #: fitted ring only approximates the improved controller: where that gait is not
+    #: period-one, its one recorded stride is not its cycle and the ring can fall
+    verify: bool = False
 
     def __post_init__(self) -> None:
         if self.fit not in FITS:
@@ -302,7 +307,7 @@ def relocate(walker: base.Walker, ring: Ring, gains: Any, *, incline: float,
     on ``incline``; one stride is recorded; C_adj is placed along it with the same number
     of PEs and G_adj fitted by regression so that u(.; C_adj, G_adj) approximates
     u(.; C, G_new). M and sigma stay fixed. ``report['relocation_*']`` is the action error
-    on the new cycle.
+    on the new cycle. With ``options.verify`` the new ring must walk the incline itself.
     """
     new_params = ring.params._replace(gains=jnp.asarray(gains, jnp.float64))
     opts = dataclasses.replace(options, n_pe=int(ring.params.centers.shape[0]))
@@ -312,6 +317,13 @@ def relocate(walker: base.Walker, ring: Ring, gains: Any, *, incline: float,
         raise RingError(f"the gait on incline {incline} is not period-one: successive "
                         f"post-impact states differ by {cycle.convergence:.2g} "
                         f"> {options.max_convergence:g}")
-    return _fit(walker, manifold.action, new_params, cycle, np.asarray(ring.params.scale),
+    done = _fit(walker, manifold.action, new_params, cycle, np.asarray(ring.params.scale),
                 float(ring.params.sigma), opts, np.random.default_rng(seed),
                 ring.iteration + 1 if iteration is None else iteration, incline, "relocation")
+    if options.verify:
+        try:
+            record_cycle(walker, manifold.action, done.params, done.start_state,
+                         incline=incline, options=opts)
+        except RingError as exc:
+            raise RingError(f"the relocated ring does not walk its own incline: {exc}") from None
+    return done
