@@ -264,6 +264,61 @@ def test_passive_compass_on_the_walk_terrain_runs(passive):
     assert mc.steps > 64 and mc.walks == 64
 
 
+def test_steady_states_on_every_level_by_continuation(passive):
+    strides, x0 = passive
+    levels = np.round(np.arange(-0.06, -0.015, 0.01), 12)  # 5 levels, all walkable
+    states, ok = mfpt.settled_levels(strides, x0, levels)
+    assert ok.all()
+    for lv, x in zip(levels, states, strict=True):  # each level's own fixed point
+        again = strides(x[None], st.slope_ground(np.array([lv])))
+        np.testing.assert_allclose(again.x[0], x, atol=1e-6)
+    # reached by continuation, not from the middle's state at once: the passive walker
+    # started on -0.02 from its -0.05 cycle does not walk 30 strides
+    assert mfpt.settled(strides, x0, -0.02)[1] is False
+    # the passive walker walks -0.09 ... -0.01 but not -0.10 or the flat: those levels,
+    # and the ones beyond them, get x0 back
+    levels = np.round(np.arange(-0.11, 0.015, 0.01), 12)  # -0.11 ... +0.01, middle -0.05
+    states, ok = mfpt.settled_levels(strides, x0, levels)
+    assert ok.tolist() == [False] * 2 + [True] * 9 + [False] * 2
+    assert np.array_equal(states[~ok], np.tile(x0, (4, 1)))
+
+
+def test_walks_on_the_walk_terrain_start_on_their_first_tiles_level(passive):
+    strides, x0 = passive
+    model = st.InclineWalk(-0.07, -0.03, 0.01, seed=1)
+    starts = np.arange(5.0)[:, None] * np.ones(x0.size)  # level k's start: all k
+    grounds = mfpt._grounds_for(model, 8, starts)
+    rng = np.random.default_rng(0)
+    got = grounds.reset(np.arange(8), rng)
+    assert np.array_equal(got[:, 0], [grounds.levels[s][0] for s in range(8)])
+    assert len(set(got[:, 0])) > 1  # stationary first levels
+    # the loop starts each walk from the state reset gives it
+    seen = []
+
+    def reset(slots, rng):
+        return np.full((slots.size, x0.size), 7.0 + slots[:, None])
+
+    def step(x, feet, rng):
+        seen.append(x.copy())
+        n = x.shape[0]
+        return mfpt.StrideBatch(x, np.zeros(n, bool), np.full(n, base.FALL), np.zeros(n),
+                                np.zeros(n))
+
+    mfpt.walks_until_failure(step, x0, walks=4, batch=2, step_cap=5, seed=0, reset=reset)
+    assert [x[:, 0].tolist() for x in seen] == [[7.0, 8.0], [7.0, 8.0]]
+
+
+def test_estimate_on_the_walk_terrain_starts_from_every_levels_steady_state(passive):
+    strides, x0 = passive
+    model = st.InclineWalk(-0.07, -0.03, 0.01, seed=1)
+    out = mfpt.estimate(strides, x0, model, method="montecarlo", walks=32, step_cap=20,
+                        batch=16)
+    assert (out["start"], out["levels_settled"], out["levels"]) == ("levels", 5, 5)
+    iid = mfpt.estimate(strides, x0, st.IidSlopes(-0.05, 0.01), method="montecarlo",
+                        walks=16, step_cap=5, batch=16)
+    assert iid["start"] == "mean" and "levels" not in iid
+
+
 def test_cli_mfpt_mesh_json(capsys, passive):
     rc = cli.main(["mfpt", "passive", "--model", "compass", "--mean", "-0.05", "--std", "0.02",
                    "--method", "mesh", "--bins", "6", "--spacing", "3", "--quiet", "--json"])

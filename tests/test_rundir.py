@@ -44,3 +44,21 @@ def test_map_raises_the_first_error(tmp_path):
 
     with pytest.raises(ValueError, match="piece 2 failed"):
         run.map(fn, [0, 1, 2, 3])
+
+
+def test_a_cached_piece_of_an_older_rule_is_measured_again(tmp_path):
+    with rundir.RunDir(str(tmp_path / "run"), _Config(), "compass", progress=False) as run:
+        calls = []
+
+        def compute(rule):
+            calls.append(rule)
+            return {"value": len(calls), "rule": rule}
+
+        piece = "x.json"
+        assert run.cached_json(piece, lambda: compute("old"))["value"] == 1
+        assert run.cached_json(piece, lambda: compute("old"))["value"] == 1  # read back
+        current = lambda d: d.get("rule") == "new"  # noqa: E731
+        assert run.cached_json(piece, lambda: compute("new"), current)["value"] == 2
+        assert run.cached_json(piece, lambda: compute("new"), current)["value"] == 2
+        assert calls == ["old", "new"]
+    assert "measured by an older rule" in (tmp_path / "run" / "log.txt").read_text()

@@ -191,14 +191,51 @@ def settle(strides: Strides, x0: Any, incline: float, count: int = 30) -> np.nda
 def settled(strides: Strides, x0: Any, incline: float, count: int = 30
             ) -> tuple[np.ndarray, bool]:
     """:func:`settle`, and whether every stride succeeded (False: ``x0`` came back)."""
-    x = np.asarray(x0, dtype=float)[None]
-    ground = st.slope_ground(np.array([incline]))
+    x, ok = _settle_rows(strides, np.asarray(x0, dtype=float)[None], np.array([incline]),
+                         count)
+    return x[0], bool(ok[0])
+
+
+def _settle_rows(strides: Strides, x0s: np.ndarray, inclines: np.ndarray, count: int
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Row i walks ``count`` strides from ``x0s[i]`` on ``inclines[i]``: the final states
+    (a row that failed gets its start back) and which rows never failed."""
+    x, ok = x0s.copy(), np.ones(len(x0s), bool)
+    ground = st.slope_ground(np.asarray(inclines, dtype=float))
     for _ in range(count):
         res = strides(x, ground)
-        if not res.ok[0]:
-            return np.asarray(x0, dtype=float), False
-        x = res.x
-    return x[0], True
+        ok &= res.ok
+        if not ok.any():
+            break
+        x = np.where(ok[:, None], res.x, x)
+    return np.where(ok[:, None], x, x0s), ok
+
+
+def settled_levels(strides: Strides, x0: Any, levels: Any, count: int = 30
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The controller's steady state on every incline of ``levels`` (in order), by
+    continuation: the middle level(s) are settled from ``x0`` (a state settled on the
+    middle incline), then outward one level at a time, each from its inner neighbour's
+    settled state (both arms in one batch), ``count`` strides per level, as on a terrain
+    whose incline changes one level at a time. Returns ``(states (L, n), ok (L,))``; a
+    level the controller cannot walk, or cannot reach because an inner one failed, gets
+    ``x0`` and ``ok`` False."""
+    x0 = np.asarray(x0, dtype=float)
+    levels = np.asarray(levels, dtype=float)
+    states, ok = np.tile(x0, (levels.size, 1)), np.zeros(levels.size, bool)
+    middle = 0.5 * (levels.size - 1)
+    offset = np.arange(levels.size) - middle
+    rank = np.floor(np.abs(offset)).astype(int)
+    inner = np.where(offset < 0, np.arange(levels.size) + 1, np.arange(levels.size) - 1)
+    for r in range(int(rank.max()) + 1 if levels.size else 0):
+        rows = np.nonzero(rank == r)[0]
+        if r:
+            rows = rows[ok[inner[rows]]]
+        if rows.size:
+            starts = states[inner[rows]] if r else states[rows]
+            x, ok[rows] = _settle_rows(strides, starts, levels[rows], count)
+            states[rows] = np.where(ok[rows][:, None], x, x0)
+    return states, ok
 
 
 # --- Monte Carlo --------------------------------------------------------------------------
@@ -209,7 +246,8 @@ class _IidGrounds:
         self.model = model
 
     def reset(self, slots: np.ndarray, rng: np.random.Generator) -> None:
-        """Fresh terrain for the walks in ``slots`` (i.i.d.: nothing to keep)."""
+        """Fresh terrain for the walks in ``slots`` (i.i.d.: nothing to keep); the walks
+        start from the common start state."""
 
     def grounds(self, feet: np.ndarray, rng: np.random.Generator):
         """Ground of the next stride of every walk, relative to its stance foot."""
@@ -218,19 +256,25 @@ class _IidGrounds:
 
 class _WalkGrounds:
     """Per-walk realized tiles of :class:`~manifold_control.stochastic_terrain.InclineWalk`,
-    extended as the walk goes (stationary start, no end)."""
+    extended as the walk goes (stationary start, no end). With ``starts`` (one state per
+    level), a walk starts from the state of its first tile's level."""
 
     _BLOCK = 256
 
-    def __init__(self, model: st.InclineWalk, slots: int):
-        self.model = model
+    def __init__(self, model: st.InclineWalk, slots: int, starts: np.ndarray | None = None):
+        self.model, self.starts = model, starts
         self.ends = [np.zeros(0)] * slots  # tile end positions (m, from the walk's start)
         self.levels = [np.zeros(0, dtype=int)] * slots
 
-    def reset(self, slots: np.ndarray, rng: np.random.Generator) -> None:
+    def reset(self, slots: np.ndarray, rng: np.random.Generator) -> np.ndarray | None:
+        """Fresh terrain for the walks in ``slots``; their start states (None: the
+        common one)."""
         for s in slots:
             self.ends[s], self.levels[s] = np.zeros(0), np.zeros(0, dtype=int)
             self._extend(s, rng)
+        if self.starts is None:
+            return None
+        return self.starts[[int(self.levels[s][0]) for s in slots]]
 
     def _extend(self, s: int, rng: np.random.Generator) -> None:
         start = None if self.levels[s].size == 0 else int(self.levels[s][-1])
@@ -256,8 +300,10 @@ class _WalkGrounds:
         return st.stride_ground(before, mid, after, b1, b2)
 
 
-def _grounds_for(model: st.Model, slots: int):
-    return (_IidGrounds if isinstance(model, st.IidSlopes) else _WalkGrounds)(model, slots)
+def _grounds_for(model: st.Model, slots: int, level_starts: np.ndarray | None = None):
+    if isinstance(model, st.IidSlopes):
+        return _IidGrounds(model, slots)
+    return _WalkGrounds(model, slots, level_starts)
 
 
 @dataclass
@@ -310,7 +356,8 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
 
     ``batch`` walks go at once; a walk ends at its first failed stride or after
     ``step_cap`` strides (outcome ``cap``), and its slot starts a fresh walk from ``x0``
-    (``reset(slots, rng)`` draws fresh terrain) until ``walks`` walks have started. With
+    (``reset(slots, rng)`` draws fresh terrain, and may return the walks' own start
+    states in place of ``x0``) until ``walks`` walks have started. With
     ``time_budget`` (s) the loop stops when it is spent, with ``stride_budget`` when that
     many strides have been taken (reproducible, unlike a time budget); walks under way
     then count with the strides they took (``budget_hit``; the Poisson rate needs only
@@ -328,8 +375,8 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
     n_steps = np.zeros(slots, dtype=np.int64)
     dist, tim = np.zeros(slots), np.zeros(slots)
     active = np.ones(slots, bool)
-    if reset is not None:
-        reset(np.arange(slots), rng)
+    if reset is not None and (first := reset(np.arange(slots), rng)) is not None:
+        x = np.array(first, dtype=float)
     started, falls, steps, finished = slots, 0, 0, 0
     tot_dist = tot_time = 0.0
     outcomes: dict[str, int] = {}
@@ -370,8 +417,8 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
             if new.size:
                 started += new.size
                 x[new], feet[new], n_steps[new], dist[new], tim[new] = x0, 0.0, 0, 0.0, 0.0
-                if reset is not None:
-                    reset(new, rng)
+                if reset is not None and (fresh := reset(new, rng)) is not None:
+                    x[new] = fresh
     est, lo, hi = markov.mfpt_interval(falls, steps, confidence)
     return MonteCarlo(falls, steps, finished, falls / steps if steps else math.nan,
                       markov.failure_interval(falls, steps, confidence), est, lo, hi,
@@ -384,11 +431,13 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
 def monte_carlo(strides: Strides, x0: Any, model: st.Model, *, walks: int = 1024,
                 step_cap: int = 10_000, batch: int = 512, seed: int | None = None,
                 time_budget: float | None = None, stride_budget: int | None = None,
-                progress: bool = False) -> MonteCarlo:
+                progress: bool = False, level_starts: np.ndarray | None = None
+                ) -> MonteCarlo:
     """Monte Carlo MFPT of a controller from post-impact state ``x0`` on ``model``
     (fresh terrain per walk, seeded by ``seed``, default the model's own; ``batch`` walks
-    at a time)."""
-    grounds = _grounds_for(model, min(batch, walks))
+    at a time). ``level_starts`` (``walk`` terrain): one start state per incline level,
+    each walk starting from its first tile's (:func:`settled_levels`)."""
+    grounds = _grounds_for(model, min(batch, walks), level_starts)
 
     def step(x, feet, rng):
         return strides(x, grounds.grounds(feet, rng))
@@ -681,6 +730,14 @@ def start_incline(model: st.Model) -> float:
     return 0.5 * (model.lo + model.hi)
 
 
+def start_rule(model: st.Model, method: str) -> str:
+    """Where :func:`estimate`'s walks start: ``"levels"`` (Monte Carlo on the ``walk``
+    terrain: each walk from the controller's steady state on its first tile's incline,
+    :func:`settled_levels`) or ``"mean"`` (every walk, or the mesh, from the state settled
+    on the model's mean incline)."""
+    return "levels" if method == "montecarlo" and isinstance(model, st.InclineWalk) else "mean"
+
+
 def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh",
              bins: int = 20, spacing: float = 1.0, max_cells: int = 20_000,
              walks: int = 4096, step_cap: int = 10_000, time_budget: float | None = None,
@@ -690,17 +747,28 @@ def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh"
     from its state settled on the model's mean incline (``settled``: False when a stride
     of the settling failed and the walks start from ``x0`` itself); a JSON-able dict.
     ``start``: that settling's result, :func:`settled` ``(strides, x0, start_incline(model))``,
-    where the caller has it already (several models with one mean)."""
+    where the caller has it already (several models with one mean).
+
+    The Monte Carlo walks on the ``walk`` terrain start from the level of their first
+    tile, stationary-distributed, so each starts from the controller's steady state on
+    that level (``start`` ``"levels"``, :func:`start_rule`; ``levels_settled``: on how
+    many levels it has one): from the middle level's state, most walks would begin with a
+    jump of several levels that no walk on the terrain meets."""
     x, ok = settled(strides, x0, start_incline(model)) if start is None else start
     t0 = time.perf_counter()
+    rule, extra = start_rule(model, method), {}
     if method == "mesh":
         out = mesh(strides, x, model, bins=bins, spacing=spacing, max_cells=max_cells,
                    progress=progress).to_json()
     elif method == "montecarlo":
+        level_starts = None
+        if rule == "levels":
+            level_starts, level_ok = settled_levels(strides, x, model.levels)
+            extra = {"levels_settled": int(level_ok.sum()), "levels": int(level_ok.size)}
         out = monte_carlo(strides, x, model, walks=walks, step_cap=step_cap, batch=batch,
                           seed=seed, time_budget=time_budget, stride_budget=stride_budget,
-                          progress=progress).to_json()
+                          progress=progress, level_starts=level_starts).to_json()
     else:
         raise ValueError(f"unknown MFPT method {method!r} (use 'mesh' or 'montecarlo')")
-    return {**out, "start_state": [float(v) for v in x], "settled": ok,
-            "total_s": time.perf_counter() - t0}
+    return {**out, "start_state": [float(v) for v in x], "settled": ok, "start": rule,
+            **extra, "total_s": time.perf_counter() - t0}

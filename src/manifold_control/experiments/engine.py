@@ -678,13 +678,15 @@ class Experiment(rundir.RunDir):
                 parts, key=lambda ring: abs(ring.incline - incline)).start_state
             strides = mfpt_mod.Strides(self.walker, c.policy, c.params, dt=self.config.dt,
                                        chunk=cfg.walks_at_once, threads=1)
+            rule = mfpt_mod.start_rule(model, "montecarlo")
             return self.cached_json(os.path.join("measurements", "mfpt", f"{label}_{name}.json"),
                                     lambda: mfpt_mod.estimate(
                                         strides, x0, model, method="montecarlo",
                                         walks=10**9, step_cap=cfg.step_cap,
                                         stride_budget=budget, batch=cfg.walks_at_once,
                                         seed=cfg.seed,
-                                        start=settled(name, strides, x0, incline)))
+                                        start=settled(name, strides, x0, incline)),
+                                    current=lambda d: d.get("start", "mean") == rule)
 
         def run(jobs: list[tuple], desc: str) -> dict:
             """Every job's estimate, less its timings (``summary.json`` holds results only:

@@ -434,12 +434,17 @@ class RunDir:
             return
         terrain_mod.write_json_atomic(path, data)
 
-    def cached_json(self, relpath: str, compute: Callable[[], dict]) -> dict:
-        """The JSON at ``relpath`` if a previous run wrote it, else ``compute()`` written
-        atomically there."""
+    def cached_json(self, relpath: str, compute: Callable[[], dict],
+                    current: Callable[[dict], bool] | None = None) -> dict:
+        """The JSON at ``relpath`` if a previous run wrote it (and ``current`` accepts it:
+        a piece measured by an older rule is measured again, logged), else ``compute()``
+        written atomically there."""
         path = self.path(relpath)
         if os.path.exists(path):
-            return self._load_json(relpath)
+            data = self._load_json(relpath)
+            if current is None or current(data):
+                return data
+            self.log(f"{relpath} was measured by an older rule: measured again")
         data = compute()
         terrain_mod.write_json_atomic(path, data)
         return data
