@@ -59,8 +59,8 @@ def test_options_reach_nested_fields_and_others_are_refused():
 
 def test_the_paper_protocol_is_the_papers_stated_settings():
     """``--protocol paper``: the compass run with the paper's 10 downhill iterations, one
-    start state per candidate, every relocated ring accepted, no step halved and every
-    ring in the composite, everything else as the default; RABBIT's defaults but
+    start state per candidate, no step halved and every ring in the composite,
+    everything else as the default; RABBIT's defaults but
     for the composite, chosen by the margins as in the paper; the three-link experiment
     has none; it takes no other option."""
     paper = registry.build_config("compass", seed=4, options={"protocol": "paper"})
@@ -69,8 +69,7 @@ def test_the_paper_protocol_is_the_papers_stated_settings():
     assert (ours.down_iterations, ours.search.starts) == (12, 3)
     assert paper == dataclasses.replace(ours, down_iterations=10,
                                         search=dataclasses.replace(ours.search, starts=1),
-                                        composite_choice="every", step_halvings=0,
-                                        ring=dataclasses.replace(ours.ring, verify=False))
+                                        composite_choice="every", step_halvings=0)
     assert registry.build_config("rabbit", seed=2, options={"protocol": "paper"}) == \
         dataclasses.replace(registry.build_config("rabbit", seed=2), composite_choice="cover")
     with pytest.raises(InputError, match="no paper protocol"):
@@ -157,11 +156,11 @@ def test_the_compass_composite_is_pruned_by_default_and_every_ring_in_the_papers
         compass.CompassConfig(composite_choice="validated")
 
 
-def test_compass_shaping_verifies_rings_and_halves_steps_except_in_the_papers_protocol():
+def test_compass_shaping_halves_a_failed_step_except_in_the_papers_protocol():
     experiment = compass.CompassExperiment.__new__(compass.CompassExperiment)
-    for cfg, beyond in ((compass.CompassConfig(), True), (compass.CompassConfig.paper(), False)):
+    for cfg, halvings in ((compass.CompassConfig(), 2), (compass.CompassConfig.paper(), 0)):
         experiment.config = cfg
-        assert [b.halvings for b in experiment.branches()] == [2 * beyond] * 2
-        assert cfg.ring.verify is beyond
+        assert [b.halvings for b in experiment.branches()] == [halvings] * 2
+        assert not cfg.ring.verify  # measured, not the default (docs)
     with pytest.raises(InputError, match="step_halvings"):
         compass.CompassConfig(step_halvings=-1)

@@ -5,8 +5,8 @@
 2. Shaping downhill 12 iterations (-0.01 each, to -0.17) and uphill 10 (+0.005 each),
    both from the initial ring: the stochastic search (eta = 0.1, unit covariance, 3
    adoptions, value = rewards summed over 20 steps), then relocation. Beyond the paper,
-   a relocated ring must walk its own incline, and a step the walker cannot settle
-   after is halved (twice at most) instead of ending the branch.
+   a step the walker cannot settle after is halved (twice at most) instead of ending
+   the branch.
 3. Margins (10 s test) and Floquet multipliers of every ring on its own incline.
 4. The composite (Sec. III-C.2): every ring, less (beyond the paper) those whose removal
    crosses more of 30 validation round trips and descents (seeds 5000-5029), pruned one
@@ -77,9 +77,7 @@ class CompassConfig:
     #: times, so the branch goes on instead of stopping (docs)
     step_halvings: int = 2
     #: ridge 1e-4 keeps neighbouring PEs' gains from cancelling in the composite (docs)
-    #: verify (beyond the paper): a relocated ring that falls on its own incline is
-    #: refused, and the step retried and halved (docs)
-    ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4, verify=True)
+    ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
     #: starts=3: candidates valued from the start state and two perturbed copies (docs)
     search: random_search.RandomSearchConfig = random_search.RandomSearchConfig(starts=3)
     effort_weight: float = 0.01  #: of the reward r = v_hip_x - effort_weight u^2
@@ -106,13 +104,12 @@ class CompassConfig:
     def paper() -> CompassConfig:
         """The paper's protocol where Sec. IV-A states it (``--protocol paper``): 10
         downhill iterations (to -0.15), each candidate valued from the ring's start
-        state alone, every relocated ring accepted, no step halved, and every ring in
-        the composite; the choices the paper leaves open keep their defaults (docs)."""
+        state alone, no step halved, and every ring in the composite; the choices the
+        paper leaves open keep their defaults (docs)."""
         base = CompassConfig()
         return dataclasses.replace(base, down_iterations=10,
                                    search=dataclasses.replace(base.search, starts=1),
-                                   composite_choice="every", step_halvings=0,
-                                   ring=dataclasses.replace(base.ring, verify=False))
+                                   composite_choice="every", step_halvings=0)
 
     @staticmethod
     def quick() -> CompassConfig:
