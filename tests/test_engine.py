@@ -158,7 +158,7 @@ def test_the_compass_composite_is_pruned_by_default_and_every_ring_in_the_papers
 
 def test_compass_shaping_halves_a_failed_step_except_in_the_papers_protocol():
     experiment = compass.CompassExperiment.__new__(compass.CompassExperiment)
-    for cfg, halvings in ((compass.CompassConfig(), 2), (compass.CompassConfig.paper(), 0)):
+    for cfg, halvings in ((compass.CompassConfig(), 3), (compass.CompassConfig.paper(), 0)):
         experiment.config = cfg
         assert [b.halvings for b in experiment.branches()] == [halvings] * 2
         assert not cfg.ring.verify  # measured, not the default (docs)

@@ -5,7 +5,7 @@
 2. Shaping downhill 12 iterations (-0.01 each, to -0.17) and uphill 10 (+0.005 each),
    both from the initial ring: the stochastic search (eta = 0.1, unit covariance, 3
    adoptions, value = rewards summed over 20 steps), then relocation. Beyond the paper,
-   a step the walker cannot settle after is halved (twice at most) instead of ending
+   a step the walker cannot settle after is halved (three times at most) instead of ending
    the branch.
 3. Margins (10 s test) and Floquet multipliers of every ring on its own incline.
 4. The composite (Sec. III-C.2): every ring, less (beyond the paper) those whose removal
@@ -75,7 +75,7 @@ class CompassConfig:
     up_iterations: int = 10
     #: beyond the paper: a step the walker cannot settle after is halved up to this many
     #: times, so the branch goes on instead of stopping (docs)
-    step_halvings: int = 2
+    step_halvings: int = 3
     #: ridge 1e-4 keeps neighbouring PEs' gains from cancelling in the composite (docs)
     ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
     #: starts=3: candidates valued from the start state and two perturbed copies (docs)
