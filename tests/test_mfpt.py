@@ -313,7 +313,7 @@ def test_estimate_on_the_walk_terrain_starts_from_every_levels_steady_state(pass
     model = st.InclineWalk(-0.07, -0.03, 0.01, seed=1)
     out = mfpt.estimate(strides, x0, model, method="montecarlo", walks=32, step_cap=20,
                         batch=16)
-    assert (out["start"], out["levels_settled"], out["levels"]) == ("levels", 5, 5)
+    assert (out["start"], out["levels_settled"], out["levels"]) == ("level-steady", 5, 5)
     iid = mfpt.estimate(strides, x0, st.IidSlopes(-0.05, 0.01), method="montecarlo",
                         walks=16, step_cap=5, batch=16)
     assert iid["start"] == "mean" and "levels" not in iid

@@ -214,12 +214,13 @@ def _settle_rows(strides: Strides, x0s: np.ndarray, inclines: np.ndarray, count:
 def settled_levels(strides: Strides, x0: Any, levels: Any, count: int = 30
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The controller's steady state on every incline of ``levels`` (in order), by
-    continuation: the middle level(s) are settled from ``x0`` (a state settled on the
-    middle incline), then outward one level at a time, each from its inner neighbour's
-    settled state (both arms in one batch), ``count`` strides per level, as on a terrain
-    whose incline changes one level at a time. Returns ``(states (L, n), ok (L,))``; a
-    level the controller cannot walk, or cannot reach because an inner one failed, gets
-    ``x0`` and ``ok`` False."""
+    continuation: the middle level(s) are settled from ``x0``, then outward one level at
+    a time, each from its inner neighbour's settled state (both arms in one batch),
+    ``count`` strides per level, as on a terrain whose incline changes one level at a
+    time. A level whose inner neighbour has no steady state is settled from ``x0``
+    itself (a ring trained far from the middle has steady states near its own incline).
+    Returns ``(states (L, n), ok (L,))``; a level the controller cannot walk gets ``x0``
+    and ``ok`` False."""
     x0 = np.asarray(x0, dtype=float)
     levels = np.asarray(levels, dtype=float)
     states, ok = np.tile(x0, (levels.size, 1)), np.zeros(levels.size, bool)
@@ -229,12 +230,10 @@ def settled_levels(strides: Strides, x0: Any, levels: Any, count: int = 30
     inner = np.where(offset < 0, np.arange(levels.size) + 1, np.arange(levels.size) - 1)
     for r in range(int(rank.max()) + 1 if levels.size else 0):
         rows = np.nonzero(rank == r)[0]
-        if r:
-            rows = rows[ok[inner[rows]]]
-        if rows.size:
-            starts = states[inner[rows]] if r else states[rows]
-            x, ok[rows] = _settle_rows(strides, starts, levels[rows], count)
-            states[rows] = np.where(ok[rows][:, None], x, x0)
+        reached = ok[inner[rows]] if r else np.zeros(rows.size, bool)
+        starts = np.where(reached[:, None], states[inner[rows]], x0)
+        x, ok[rows] = _settle_rows(strides, starts, levels[rows], count)
+        states[rows] = np.where(ok[rows][:, None], x, x0)
     return states, ok
 
 
@@ -731,11 +730,12 @@ def start_incline(model: st.Model) -> float:
 
 
 def start_rule(model: st.Model, method: str) -> str:
-    """Where :func:`estimate`'s walks start: ``"levels"`` (Monte Carlo on the ``walk``
+    """Where :func:`estimate`'s walks start: ``"level-steady"`` (Monte Carlo on the ``walk``
     terrain: each walk from the controller's steady state on its first tile's incline,
     :func:`settled_levels`) or ``"mean"`` (every walk, or the mesh, from the state settled
     on the model's mean incline)."""
-    return "levels" if method == "montecarlo" and isinstance(model, st.InclineWalk) else "mean"
+    return ("level-steady" if method == "montecarlo" and isinstance(model, st.InclineWalk)
+            else "mean")
 
 
 def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh",
@@ -751,7 +751,7 @@ def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh"
 
     The Monte Carlo walks on the ``walk`` terrain start from the level of their first
     tile, stationary-distributed, so each starts from the controller's steady state on
-    that level (``start`` ``"levels"``, :func:`start_rule`; ``levels_settled``: on how
+    that level (``start`` ``"level-steady"``, :func:`start_rule`; ``levels_settled``: on how
     many levels it has one): from the middle level's state, most walks would begin with a
     jump of several levels that no walk on the terrain meets."""
     x, ok = settled(strides, x0, start_incline(model)) if start is None else start
@@ -762,7 +762,7 @@ def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh"
                    progress=progress).to_json()
     elif method == "montecarlo":
         level_starts = None
-        if rule == "levels":
+        if rule == "level-steady":
             level_starts, level_ok = settled_levels(strides, x, model.levels)
             extra = {"levels_settled": int(level_ok.sum()), "levels": int(level_ok.size)}
         out = monte_carlo(strides, x, model, walks=walks, step_cap=step_cap, batch=batch,
