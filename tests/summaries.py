@@ -16,7 +16,8 @@ RTOL = 1e-6
 #: what runs gained after the references were recorded (tested on their own): the MFPT
 #: phase's summary and configuration key, and its figure; the configuration's choice of
 #: the composite's rule (the references' rule is the quick runs' ``cover``)
-ADDED_KEYS = ("mfpt", "mfpt_std", "composite_choice", "step_halvings")
+ADDED_KEYS = ("mfpt", "mfpt_std", "composite_choice", "step_halvings",
+              "step_redraws")
 ADDED_FIGURES = ("mfpt_sigma.png",)
 
 

@@ -69,7 +69,8 @@ def test_the_paper_protocol_is_the_papers_stated_settings():
     assert (ours.down_iterations, ours.search.starts) == (12, 3)
     assert paper == dataclasses.replace(ours, down_iterations=10,
                                         search=dataclasses.replace(ours.search, starts=1),
-                                        composite_choice="every", step_halvings=0)
+                                        composite_choice="every", step_halvings=0,
+                                        step_redraws=0)
     assert registry.build_config("rabbit", seed=2, options={"protocol": "paper"}) == \
         dataclasses.replace(registry.build_config("rabbit", seed=2), composite_choice="cover")
     with pytest.raises(InputError, match="no paper protocol"):
@@ -156,11 +157,12 @@ def test_the_compass_composite_is_pruned_by_default_and_every_ring_in_the_papers
         compass.CompassConfig(composite_choice="validated")
 
 
-def test_compass_shaping_halves_a_failed_step_except_in_the_papers_protocol():
+def test_compass_shaping_halves_and_redraws_except_in_the_papers_protocol():
     experiment = compass.CompassExperiment.__new__(compass.CompassExperiment)
-    for cfg, halvings in ((compass.CompassConfig(), 3), (compass.CompassConfig.paper(), 0)):
+    for cfg, n in ((compass.CompassConfig(), 3), (compass.CompassConfig.paper(), 0)):
         experiment.config = cfg
-        assert [b.halvings for b in experiment.branches()] == [halvings] * 2
+        assert [(b.halvings, b.redraws) for b in experiment.branches()] == [(n, n)] * 2
         assert not cfg.ring.verify  # measured, not the default (docs)
-    with pytest.raises(InputError, match="step_halvings"):
-        compass.CompassConfig(step_halvings=-1)
+    for name in ("step_halvings", "step_redraws"):
+        with pytest.raises(InputError, match=name):
+            compass.CompassConfig(**{name: -1})

@@ -68,3 +68,31 @@ def test_a_failed_step_is_halved_and_the_branch_still_reaches_every_incline(comp
     # without halving, the same branch stops at its first iteration
     assert shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS,
                          retries=0).stopped.startswith("iteration 1 ")
+
+
+def test_a_dead_end_sends_the_branch_back_to_draw_the_ring_before_it_again(compass, start):
+    calls, saved = [], {}
+
+    def improve(ring, incline, k, draw=0):
+        calls.append((k, draw))
+        # iteration 2 falls from the ring of iteration 1 unless that ring is its 2nd redraw
+        gains = np.zeros_like(np.asarray(ring.params.gains))
+        if k == 2 and ring.report.get("draw", 0) < 2:
+            gains[:, 0, :] = 50.0
+        return gains, {}
+
+    branch = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS, retries=0,
+                           redraws=2, save=saved.__setitem__)
+    assert branch.stopped is None
+    assert calls == [(1, 0), (2, 0), (1, 1), (2, 0), (1, 2), (2, 0)]
+    assert [r.report.get("draw", 0) for r in branch.rings[1:]] == [2, 0]
+    assert saved[1] is branch.rings[1] and np.allclose([r.incline for r in branch.rings],
+                                                       [-0.05, -0.06, -0.07])
+    calls.clear()
+    again = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS, redraws=2,
+                          load=saved.get)
+    assert calls == [] and again.rings[1].report["draw"] == 2
+    # one redraw is not enough: the branch stops at iteration 2, saying so
+    stopped = shaping.shape(compass, start, [-0.06, -0.07], improve, options=OPTS, retries=0,
+                            redraws=1).stopped
+    assert stopped.startswith("iteration 2 ") and "drawn 1 more times" in stopped

@@ -6,7 +6,8 @@
    both from the initial ring: the stochastic search (eta = 0.1, unit covariance, 3
    adoptions, value = rewards summed over 20 steps), then relocation. Beyond the paper,
    a step the walker cannot settle after is halved (three times at most) instead of ending
-   the branch.
+   the branch, and where even the smallest step fails, the ring before it is drawn afresh
+   (three times at most).
 3. Margins (10 s test) and Floquet multipliers of every ring on its own incline.
 4. The composite (Sec. III-C.2): every ring, less (beyond the paper) those whose removal
    crosses more of 30 validation round trips and descents (seeds 5000-5029), pruned one
@@ -76,6 +77,9 @@ class CompassConfig:
     #: beyond the paper: a step the walker cannot settle after is halved up to this many
     #: times, so the branch goes on instead of stopping (docs)
     step_halvings: int = 3
+    #: beyond the paper: where even the smallest step fails, the ring before it is drawn
+    #: afresh (the search's next seeds) up to this many times before the branch stops (docs)
+    step_redraws: int = 3
     #: ridge 1e-4 keeps neighbouring PEs' gains from cancelling in the composite (docs)
     ring: ring_mod.RingOptions = ring_mod.RingOptions(dt=1e-2, ridge=1e-4)
     #: starts=3: candidates valued from the start state and two perturbed copies (docs)
@@ -97,8 +101,9 @@ class CompassConfig:
         if self.composite_choice not in ("pruned", "every"):
             raise InputError(f"composite_choice must be 'pruned' or 'every', got "
                              f"{self.composite_choice!r}")
-        if self.step_halvings < 0:
-            raise InputError(f"step_halvings must be 0 or more, got {self.step_halvings}")
+        for name in ("step_halvings", "step_redraws"):
+            if getattr(self, name) < 0:
+                raise InputError(f"{name} must be 0 or more, got {getattr(self, name)}")
 
     @staticmethod
     def paper() -> CompassConfig:
@@ -109,7 +114,8 @@ class CompassConfig:
         base = CompassConfig()
         return dataclasses.replace(base, down_iterations=10,
                                    search=dataclasses.replace(base.search, starts=1),
-                                   composite_choice="every", step_halvings=0)
+                                   composite_choice="every", step_halvings=0,
+                                   step_redraws=0)
 
     @staticmethod
     def quick() -> CompassConfig:
@@ -149,9 +155,11 @@ class CompassExperiment(engine.Experiment):
     def branches(self):
         cfg = self.config
         return [engine.Branch("down", 1, cfg.down_step, cfg.down_iterations, "shaping down",
-                              halvings=cfg.step_halvings, meta={"branch": "down"}),
+                              halvings=cfg.step_halvings, redraws=cfg.step_redraws,
+                              meta={"branch": "down"}),
                 engine.Branch("up", 2, cfg.up_step, cfg.up_iterations, "shaping up",
-                              halvings=cfg.step_halvings, meta={"branch": "up"})]
+                              halvings=cfg.step_halvings, redraws=cfg.step_redraws,
+                              meta={"branch": "up"})]
 
     def learner(self, branch):
         cfg = self.config

@@ -82,6 +82,7 @@ class Branch:
     label: str  #: progress bar
     retries: int = 2  #: see :func:`manifold_control.learning.shaping.shape`
     halvings: int = 0  #: a failed step halved this many times (the same function)
+    redraws: int = 0  #: fresh draws of the iteration before a dead end (the same function)
     meta: dict = field(default_factory=dict)  #: written with every ring of the branch
 
 
@@ -577,8 +578,8 @@ class Experiment(rundir.RunDir):
                 self.walker, start[1], inclines, self.learner(b), options=self.config.ring,
                 load=lambda k: self.load_ring(self.ring_name(b, k)),
                 save=lambda k, r: self.save_ring(self.ring_name(b, k), r, **b.meta),
-                progress=bar, retries=b.retries, halvings=b.halvings, load_stop=load_stop,
-                save_stop=save_stop)
+                progress=bar, retries=b.retries, halvings=b.halvings, redraws=b.redraws,
+                load_stop=load_stop, save_stop=save_stop)
         if result.stopped:
             self.log(f"branch {b.name} stopped: {result.stopped}")
         return ([(self.ring_name(b, k), r) for k, r in enumerate(result.rings) if k > 0],

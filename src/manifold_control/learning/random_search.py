@@ -159,15 +159,17 @@ def make_improve(walker: base.Walker, reward, *, config: RandomSearchConfig,
     """A learner for :func:`manifold_control.learning.shaping.shape`: the paper's
     compass-gait search (Sec. IV-A) on the new incline.
 
-    ``improve(ring, incline, iteration) -> (gains, report)`` runs :func:`improve` from the
-    ring's gains and start state; iteration k draws from
-    ``SeedSequence([*seed, k])``, so a resumed run repeats it exactly. The report holds the
-    draws, the adoptions and the value before and after.
+    ``improve(ring, incline, iteration, draw=0) -> (gains, report)`` runs :func:`improve`
+    from the ring's gains and start state; iteration k draws from
+    ``SeedSequence([*seed, k])``, so a resumed run repeats it exactly, and its d-th fresh
+    draw (``draw=d`` > 0, a shaping branch going back) from ``SeedSequence([*seed, k, d])``.
+    The report holds the draws, the adoptions and the value before and after.
     """
 
-    def fn(prev, incline: float, k: int):
+    def fn(prev, incline: float, k: int, draw: int = 0):
+        entropy = [*seed, k, draw] if draw else [*seed, k]
         res = improve(walker, reward, prev.params, prev.start_state, incline=incline,
-                      seed=np.random.SeedSequence([*seed, k]), config=config, dt=dt)
+                      seed=np.random.SeedSequence(entropy), config=config, dt=dt)
         return res.gains, {"search_draws": res.draws, "search_adoptions": res.adoptions,
                            "value_before": res.initial_value, "value_after": res.value}
 

@@ -8,7 +8,9 @@ that incline (:func:`manifold_control.control.ring.relocate`).
 
 Each finished ring is handed to ``save`` at once, and ``load`` is asked first for every
 iteration, so an interrupted run resumes where it stopped; every iteration draws its
-randomness from its own seed, so a resumed run reaches the same rings.
+randomness from its own seed, so a resumed run reaches the same rings. A stochastic
+learner may also take ``draw=d`` (d = 1, 2, ...): the d-th fresh draw of an iteration,
+asked for only when the branch goes back (``redraws``).
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ def shape(walker: base.Walker, start: ring_mod.Ring, inclines: list[float], impr
           load: Callable[[int], ring_mod.Ring | None] = lambda k: None,
           save: Callable[[int, ring_mod.Ring], None] = lambda k, r: None,
           progress: Any = None, first_iteration: int = 1, retries: int = 2,
-          halvings: int = 0,
+          halvings: int = 0, redraws: int = 0,
           load_stop: Callable[[], str | None] = lambda: None,
           save_stop: Callable[[str], None] = lambda why: None) -> Branch:
     """Shape from ``start`` through the inclines of ``inclines`` in turn.
@@ -53,7 +55,14 @@ def shape(walker: base.Walker, start: ring_mod.Ring, inclines: list[float], impr
     fails is tried again at half its size (a quarter, ... ``halvings`` times): the ring
     of that iteration lies between the two inclines, and the next iteration aims at the
     incline again, so every incline of ``inclines`` is still reached (at most
-    ``2**halvings`` iterations each). If the smallest step fails too, the branch stops;
+    ``2**halvings`` iterations each). Beyond the paper, with ``redraws`` > 0 (for a
+    stochastic learner), a step that fails even at its smallest size sends the branch
+    back one iteration: the previous ring (a dead end) is discarded and its iteration is
+    drawn afresh from the ring before it, on the same incline (``improve(..., draw=d)``,
+    at most ``redraws`` fresh draws per iteration; the ring's report keeps ``draw``), and
+    the failed step is tried again from the new ring. Only a branch that cannot step on
+    from any of these draws stops; :attr:`Branch.stopped` says why and ``save_stop`` is
+    told (a redrawn ring is saved under its iteration, so a resumed run takes it up).
     :attr:`Branch.stopped` says why and ``save_stop`` is told. A resumed run asks
     ``load_stop`` at the first iteration it has no ring for: a recorded stop ends the
     branch there again without repeating the failed iteration (it is deterministic).
@@ -72,6 +81,14 @@ def shape(walker: base.Walker, start: ring_mod.Ring, inclines: list[float], impr
                     return branch
                 done, why = _step(walker, prev, target, step, k, improve, options, retries,
                                   halvings)
+                if done is None and redraws and len(branch.rings) > 1:
+                    again = _redraw(walker, branch.rings, k - 1, improve, options, retries,
+                                    redraws)
+                    if again is not None:
+                        save(k - 1, again)
+                        branch.rings[-1], branch.reports[-1] = again, again.report
+                        continue
+                    why = f"{why} (iteration {k - 1} drawn {redraws} more times)"
                 if done is None:
                     branch.stopped = f"iteration {k} on incline {target:+.4f}: {why}"
                     save_stop(branch.stopped)
@@ -106,11 +123,26 @@ def _step(walker, prev, target, step, k, improve, options, retries, halvings):
     return None, why
 
 
-def _iterate(walker, prev, incline, k, improve, options, retries):
-    """One shaping iteration: improve, relocate; on failure improve further and retry."""
+def _redraw(walker, rings, k, improve, options, retries, redraws):
+    """Iteration ``k`` (the ring ``rings[-1]``, a dead end) drawn afresh from
+    ``rings[-2]`` on the same incline: the first of its draws after those already made,
+    up to ``redraws``, that relocates; ``None`` if none does."""
+    dead, prev = rings[-1], rings[-2]
+    for draw in range(dead.report.get("draw", 0) + 1, redraws + 1):
+        again, _ = _iterate(walker, prev, dead.incline, k, improve, options, retries, draw)
+        if again is not None:
+            again.report.update(halvings=dead.report.get("halvings", 0), draw=draw)
+            return again
+    return None
+
+
+def _iterate(walker, prev, incline, k, improve, options, retries, draw=0):
+    """One shaping iteration: improve, relocate; on failure improve further and retry.
+    ``draw`` > 0 asks the learner for that fresh draw of the iteration."""
     current, reports, why = prev, [], ""
     for attempt in range(retries + 1):
-        gains, report = improve(current, incline, k)
+        gains, report = (improve(current, incline, k, draw=draw) if draw
+                         else improve(current, incline, k))
         reports.append(report)
         try:
             done = ring_mod.relocate(walker, prev, gains, incline=incline, options=options,
