@@ -60,10 +60,10 @@ def shape(walker: base.Walker, start: ring_mod.Ring, inclines: list[float], impr
     back one iteration: the previous ring (a dead end) is discarded and its iteration is
     drawn afresh from the ring before it, on the same incline (``improve(..., draw=d)``,
     at most ``redraws`` fresh draws per iteration; the ring's report keeps ``draw``), and
-    the failed step is tried again from the new ring. Only a branch that cannot step on
-    from any of these draws stops; :attr:`Branch.stopped` says why and ``save_stop`` is
-    told (a redrawn ring is saved under its iteration, so a resumed run takes it up).
-    :attr:`Branch.stopped` says why and ``save_stop`` is told. A resumed run asks
+    the failed step is tried again from the new ring (a redrawn ring is saved under its
+    iteration, so a resumed run takes it up). If the smallest step fails and no redraw is
+    left, the branch stops; :attr:`Branch.stopped` says why and ``save_stop`` is told. A
+    resumed run asks
     ``load_stop`` at the first iteration it has no ring for: a recorded stop ends the
     branch there again without repeating the failed iteration (it is deterministic).
     ``progress`` advances by one at each incline of ``inclines`` reached.
