@@ -66,12 +66,17 @@ def env_score(run: str, model: str) -> dict[str, float]:
 
 
 def manifold_row(run: str, score_in_env: bool) -> dict:
+    from manifold_control.experiments import registry
+
     summary = _load(os.path.join(run, "summary.json"))
     model = summary["experiment"]
-    success = {"round_trip" if key == "rough_terrain_stats" else "descent":
-               summary[key]["composite"]["success_rate"]
-               for key in ("rough_terrain_stats", "rough_terrain_descent_stats")
-               if key in summary}
+    # the first kind of trial terrain is summarized as rough_terrain_stats, the others as
+    # rough_terrain_KIND_stats (compass: round_trip and descent; RABBIT: random)
+    spec = registry.experiment(model).EXPERIMENT
+    kinds = list(spec.config_class().trials.waypoints())
+    keys = ["rough_terrain_stats", *(f"rough_terrain_{k}_stats" for k in kinds[1:])]
+    success = {kind: summary[key]["composite"]["success_rate"]
+               for kind, key in zip(kinds, keys, strict=True) if key in summary}
     row = {"method": "manifold control", "model": model, "seed": summary["config"]["seed"],
            "success": success, "experience_s": manifold_experience(run),
            "wall_s": summary["wall_s"]["total"], "run": run}
