@@ -65,6 +65,19 @@ def env_score(run: str, model: str) -> dict[str, float]:
     return {kind: t["success_rate"] for kind, t in scored.items()}
 
 
+def _is_paper(spec, summary: dict) -> bool:
+    """Whether the run is of the experiment's ``--protocol paper`` configuration (where
+    the experiment has one apart from its default)."""
+    from manifold_control.experiments import config as config_mod
+
+    kind = type(spec.config_class())
+    if not hasattr(kind, "paper"):
+        return False
+    paper, default = (config_mod.to_dict(c) for c in (kind.paper(), kind()))
+    given = {**summary["config"], "seed": default["seed"]}
+    return paper != default and given == paper
+
+
 def manifold_row(run: str, score_in_env: bool) -> dict:
     from manifold_control.experiments import registry
 
@@ -77,7 +90,9 @@ def manifold_row(run: str, score_in_env: bool) -> dict:
     keys = ["rough_terrain_stats", *(f"rough_terrain_{k}_stats" for k in kinds[1:])]
     success = {kind: summary[key]["composite"]["success_rate"]
                for kind, key in zip(kinds, keys, strict=True) if key in summary}
-    row = {"method": "manifold control", "model": model, "seed": summary["config"]["seed"],
+    row = {"method": "manifold control" + (", paper protocol" if _is_paper(spec, summary)
+                                           else ""),
+           "model": model, "seed": summary["config"]["seed"],
            "success": success, "experience_s": manifold_experience(run),
            "wall_s": summary["wall_s"]["total"], "run": run}
     if score_in_env:
