@@ -12,7 +12,9 @@ as a uint8 byte array with
 * ``n_state``, ``n_control``: ``n`` and ``m``;
 * ``rings``: one dict per ring with ``ring_id``, ``incline``, ``iteration``, ``n_pe`` and
   any extra keys of the caller's;
-* ``info``: a free-form dict.
+* ``info``: a free-form dict; a composite's ``ring_beta`` (a positive number, optional)
+  makes it the ring-tempered composite (:mod:`~manifold_control.control.tempered`), 1 or
+  absent eq. 3 itself (:func:`policy_of`).
 
 :func:`save_controller` writes atomically; :func:`load_controller` validates everything and
 raises :class:`ControllerFileError` with one line naming the file and the problem.
@@ -23,6 +25,7 @@ raises :class:`ControllerFileError` with one line naming the file and the proble
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -131,6 +134,10 @@ def _check_metadata(meta: Any, arrays: dict[str, np.ndarray]) -> str | None:
         return f"walker {meta['walker']!r} is not a non-empty string"
     if not isinstance(meta["info"], dict):
         return "info is not a JSON object"
+    beta = meta["info"].get("ring_beta", 1.0)
+    if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not (
+            math.isfinite(beta) and beta > 0):
+        return f"info.ring_beta {beta!r} is not a finite positive number"
     _, n = arrays["centers"].shape
     m = arrays["gains"].shape[2]
     if (meta["n_state"], meta["n_control"]) != (n, m):
@@ -285,6 +292,21 @@ def _read(path: str) -> dict[str, np.ndarray]:
     except Exception as err:  # zipfile, zlib and format errors of damaged archives
         raise fail(f"damaged or truncated archive ({type(err).__name__}: {err})") from err
     return arrays
+
+
+def policy_of(stored: ControllerFile, beta: float | None = None) -> tuple[Any, Any]:
+    """``(policy, params)`` of a controller, ``u = policy(params, x)``: eq. 3
+    (:func:`manifold.action`), or the ring-tempered composite (:func:`tempered.action`)
+    of ring temperature ``beta`` (default: the file's ``info.ring_beta``, else 1) when
+    that is not 1."""
+    from manifold_control.control import manifold, tempered
+
+    if beta is None:
+        beta = float(stored.metadata["info"].get("ring_beta", 1.0))
+    if beta == 1.0:
+        return manifold.action, stored.params
+    rings = np.unique(stored.ring_id, return_inverse=True)[1]  # 0 .. R-1
+    return tempered.action, tempered.make(stored.params, rings, beta)
 
 
 def load_controller(path: str | os.PathLike, *, walker: str | None = None) -> ControllerFile:

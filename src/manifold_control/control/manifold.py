@@ -386,9 +386,21 @@ def action_prepared(prepared: Prepared, x: Array) -> Array:
 def _prepared_mixture(prepared: Prepared, x: Array) -> tuple[Array, tuple]:
     """:func:`action_prepared`'s ``u``, and the terms its state tangent reuses:
     ``y = M x - r``, the shifted weights ``w``, their sum and the mixed slopes."""
+    return prepared_mixture_of(prepared, *prepared_weights(prepared, x))
+
+
+def prepared_weights(prepared: Prepared, x: Array) -> tuple[Array, Array]:
+    """``y = M x - r`` and eq. 2's weights ``w_i`` (times the priors) from the prepared
+    terms, all divided by the largest (eq. 3 is invariant to that shift)."""
     y = x * prepared.params.scale - prepared.ref
     log_w = y @ prepared.weight_slopes + prepared.offsets
-    w = jnp.exp(log_w - jnp.max(log_w))  # u is invariant to the shift
+    return y, jnp.exp(log_w - jnp.max(log_w))
+
+
+def prepared_mixture_of(prepared: Prepared, y: Array, w: Array) -> tuple[Array, tuple]:
+    """Eq. 3's mixture ``sum_i w_i mu_i(x) / sum_i w_i`` of the local policies for any
+    non-negative weights ``w`` (:func:`prepared_weights`' for eq. 3 itself), with the
+    terms :func:`action_prepared`'s state tangent reuses."""
     total = jnp.sum(w)
     mixed = (w @ prepared.slopes).reshape(y.shape[0], -1)
     return (w @ prepared.bias + y @ mixed) / total, (y, w, total, mixed)

@@ -11,7 +11,9 @@
 3. Margins (10 s test) and Floquet multipliers of every ring on its own incline.
 4. The composite (Sec. III-C.2): every ring, less (beyond the paper) those whose removal
    crosses more of 30 validation round trips and descents (seeds 5000-5029), pruned one
-   at a time (``--protocol paper``: every ring). It walks blind over the paper's rough
+   at a time (``--protocol paper``: every ring); where that set still misses some of
+   them, its rings' shares of eq. 3 are tempered (beta 1.5, 2 or 3 tried on the same
+   terrains, :mod:`~manifold_control.control.tempered`). It walks blind over the paper's rough
    terrain (0 -> -0.15 -> 0 rad in tiles 0.01 rad apart); beyond the paper, the composite, every
    ring and the passive walker walk 50 seeded random terrains of that kind, and the 50
    descents (0 -> -0.15) of the same seeds.
@@ -27,6 +29,7 @@ their measured effects are in the documentation (``docs/compass.md``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -96,8 +99,14 @@ class CompassConfig:
     #: the composite: ``pruned`` (beyond the paper: every ring, less those whose removal
     #: crosses more validation terrains) or ``every`` ring (the paper's, Sec. III-C.2)
     composite_choice: str = "pruned"
+    #: beyond the paper: where the pruned composite does not cross every validation
+    #: terrain, these ring temperatures are tried on them too (control/tempered.py; docs)
+    composite_betas: tuple[float, ...] = (1.5, 2.0, 3.0)
 
     def __post_init__(self) -> None:
+        if not all(math.isfinite(b) and b > 0 for b in self.composite_betas):
+            raise InputError(f"composite_betas must be finite and > 0, got "
+                             f"{self.composite_betas}")
         if self.composite_choice not in ("pruned", "every"):
             raise InputError(f"composite_choice must be 'pruned' or 'every', got "
                              f"{self.composite_choice!r}")
@@ -115,7 +124,7 @@ class CompassConfig:
         return dataclasses.replace(base, down_iterations=10,
                                    search=dataclasses.replace(base.search, starts=1),
                                    composite_choice="every", step_halvings=0,
-                                   step_redraws=0)
+                                   step_redraws=0, composite_betas=())
 
     @staticmethod
     def quick() -> CompassConfig:
@@ -200,7 +209,10 @@ class CompassExperiment(engine.Experiment):
                     "dropped": [n for n, _ in res.rings if n not in res.chosen],
                     "rule": res.composite.metadata["info"]["choice_rule"],
                     "validation": {k: c["crossed"] for k, c in res.candidates.items()},
-                    "validation_terrains": res.candidates[next(iter(res.candidates))]["n"]}),
+                    "validation_terrains": res.candidates[next(iter(res.candidates))]["n"],
+                    "ring_beta": res.composite.metadata["info"].get("ring_beta", 1.0),
+                    **{k: v for k, v in res.composite.metadata["info"].items()
+                       if k == "ring_beta_validation"}}),
             "rough_terrain_descent_stats": res.trials.get("descent_stats"),
             "branches_stopped": res.stopped}
 

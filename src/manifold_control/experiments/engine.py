@@ -343,8 +343,7 @@ class Experiment(rundir.RunDir):
         tested set's walks, by label (``a+b`` for a grown set, ``all-a-b`` for a pruned
         one), each cached in ``measurements/validation/LABEL.json``."""
         t = self.config.trials
-        grounds = [t.terrain(t.validation_first_seed + i, kind)
-                   for kind in t.waypoints() for i in range(t.validation)]
+        grounds = self.validation_grounds()
         names = [name for name, _ in rings]
         by_name = dict(rings)
         margins = {m["name"]: m["margins"] for m in measured}
@@ -375,6 +374,41 @@ class Experiment(rundir.RunDir):
             return sorted(choose_pruned(names, score, len(grounds))), tested
         usable = [n for n in names if margins[n]["lower"] is not None]
         return sorted(choose_greedy(usable, score, size, len(grounds))), tested
+
+    def validation_grounds(self) -> list[terrain_mod.TileTerrain]:
+        """The trials' ``validation`` terrains of every kind, seeded from
+        ``validation_first_seed`` (none is a trial terrain)."""
+        t = self.config.trials
+        return [t.terrain(t.validation_first_seed + i, kind)
+                for kind in t.waypoints() for i in range(t.validation)]
+
+    def ring_beta(self, chosen: list[str], candidates: dict | None, by_name: dict
+                  ) -> tuple[float, dict | None]:
+        """The composite's ring temperature (beyond the paper;
+        :mod:`~manifold_control.control.tempered`): 1, eq. 3 itself, unless the
+        configuration's ``composite_betas`` lists others and the composite chosen on the
+        validation terrains does not cross them all; then each listed beta walks the same
+        terrains, and the one that crosses the most is taken where it crosses more than
+        beta = 1 (ties: the smaller beta). Returns beta and the terrains crossed per beta
+        tried (None when none was), each walk cached in
+        ``measurements/validation/LABEL@beta=B.json``."""
+        betas = getattr(self.config, "composite_betas", ())
+        if not betas or candidates is None or len(chosen) < 2:
+            return 1.0, None
+        label, base = next((k, c) for k, c in candidates.items()
+                           if sorted(c["rings"]) == sorted(chosen))
+        if base["crossed"] >= base["n"]:
+            return 1.0, None
+        grounds = self.validation_grounds()
+        rings = [(n, by_name[n]) for n in sorted(chosen)]
+        first = self.config.trials.validation_first_seed
+        with self.bar(len(betas), "composite: ring temperature") as bar:
+            done = self.map(lambda b: self.cached_json(
+                os.path.join("measurements", "validation", f"{label}@beta={b:g}.json"),
+                lambda: self.walk_composite(rings, grounds, first, beta=b)), betas, bar)
+        crossed = {1.0: base["crossed"]} | {b: r["crossed"] for b, r in zip(betas, done,
+                                                                          strict=True)}
+        return choose_beta(crossed), {f"{b:g}": c for b, c in crossed.items()}
 
     def composite_job(self, comp: Controller, start: ring_mod.Ring, by_name: dict,
                       chosen: list[str]) -> Job:
@@ -486,8 +520,9 @@ class Experiment(rundir.RunDir):
         with self.timed("composite"):
             chosen, rule, candidates = self.choose(rings, extra, measured)
             by_name = dict(rings + extra)
-            comp, comp_start = self._compose(chosen, rule, by_name)
-            comp_ctrl = Controller("composite", manifold.action, comp.params,
+            comp, comp_start = self._compose(chosen, rule, by_name,
+                                             *self.ring_beta(chosen, candidates, by_name))
+            comp_ctrl = Controller("composite", *files.policy_of(comp),
                                    comp_start.start_state)
             comp_measure = self.measure(self.composite_job(comp_ctrl, comp_start, by_name,
                                                               chosen))
@@ -539,14 +574,15 @@ class Experiment(rundir.RunDir):
                              **self.margin_options(job.incline))})
 
     def walk_composite(self, rings: list[Named], grounds: list[terrain_mod.TileTerrain],
-                       first_seed: int) -> dict:
-        """The composite of ``rings`` (their files) walking blind over ``grounds`` from the
-        start state of its ring trained nearest incline 0: :func:`walking.walk_many`'s
-        statistics, ``crossed`` (the successes) and the terrains' ``first_seed``."""
+                       first_seed: int, beta: float = 1.0) -> dict:
+        """The composite of ``rings`` (their files; ring temperature ``beta``) walking blind
+        over ``grounds`` from the start state of its ring trained nearest incline 0:
+        :func:`walking.walk_many`'s statistics, ``crossed`` (the successes) and the
+        terrains' ``first_seed``."""
         comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
                               for n, _ in rings])
         start = min((r for _, r in rings), key=lambda r: abs(r.incline)).start_state
-        stats = walking.walk_many(self.walker, manifold.action, comp.params, start, grounds,
+        stats = walking.walk_many(self.walker, *files.policy_of(comp, beta), start, grounds,
                                   dt=self.config.dt)
         return {**stats, "crossed": stats["outcomes"].get("success", 0),
                 "first_seed": first_seed}
@@ -585,10 +621,12 @@ class Experiment(rundir.RunDir):
         return ([(self.ring_name(b, k), r) for k, r in enumerate(result.rings) if k > 0],
                 result.stopped)
 
-    def _compose(self, chosen: list[str], rule: str, by_name: dict
+    def _compose(self, chosen: list[str], rule: str, by_name: dict, beta: float = 1.0,
+                 beta_crossed: dict | None = None
                  ) -> tuple[files.ControllerFile, ring_mod.Ring]:
-        """``composite.npz`` (Sec. III-C.2), started from the state of the chosen ring
-        trained nearest incline 0 (the flat run-up of every terrain)."""
+        """``composite.npz`` (Sec. III-C.2; ring temperature ``beta``, recorded with the
+        validation terrains crossed per beta tried), started from the state of the chosen
+        ring trained nearest incline 0 (the flat run-up of every terrain)."""
         comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
                               for n in chosen])
         start = min((by_name[n] for n in chosen), key=lambda ring: abs(ring.incline))
@@ -598,7 +636,9 @@ class Experiment(rundir.RunDir):
             info={"start_state": [float(v) for v in start.start_state],
                   "incline": start.incline, "chosen": chosen, "choice_rule": rule,
                   "start_state_rule": "start state of the chosen ring trained nearest "
-                                      "incline 0 (the flat run-up)"})
+                                      "incline 0 (the flat run-up)",
+                  **({} if beta == 1.0 else {"ring_beta": beta}),
+                  **({} if beta_crossed is None else {"ring_beta_validation": beta_crossed})})
         return comp, start
 
     def _trials(self, singles: list[Named], comp: Controller
@@ -841,6 +881,13 @@ def choose_pruned(names: list[str], score: Any, perfect: float) -> list[str]:
     """
     return _climb(tuple(names), lambda c: [tuple(x for x in c if x != n) for n in c]
                   if len(c) > 1 else [], score, perfect)
+
+
+def choose_beta(crossed: dict[float, int]) -> float:
+    """The ring temperature that crosses the most terrains (``{beta: crossed}``, with
+    beta = 1 among them); beta = 1 (eq. 3) unless another crosses more; ties between
+    the others go to the smaller."""
+    return max(sorted(crossed), key=lambda b: (crossed[b], b == 1.0, -b))
 
 
 def choose_composite(measured: list[dict], low: float, high: float, size: int) -> list[str]:

@@ -156,7 +156,7 @@ def load_named_controller(name: str, model: str | None = None):
 
 def _controller_file(path: str):
     from manifold_control import walkers
-    from manifold_control.control import files, manifold
+    from manifold_control.control import files
 
     stored = files.load_controller(path)
     try:
@@ -169,7 +169,7 @@ def _controller_file(path: str):
                     and math.isfinite(v) for v in start)):
         raise InputError(f"controller file {path}: metadata info.start_state is not a list of "
                          f"{walker.n_state} finite numbers")
-    return walker, manifold.action, stored.params, np.asarray(start, dtype=float)
+    return (walker, *files.policy_of(stored), np.asarray(start, dtype=float))
 
 
 def controller_incline(name: str, model: str | None = None) -> float:
