@@ -17,7 +17,7 @@ RTOL = 1e-6
 #: phase's summary and configuration key, and its figure; the configuration's choice of
 #: the composite's rule (the references' rule is the quick runs' ``cover``)
 ADDED_KEYS = ("mfpt", "mfpt_std", "composite_choice", "step_halvings",
-              "step_redraws")
+              "step_redraws", "composite_betas")
 ADDED_FIGURES = ("mfpt_sigma.png",)
 
 

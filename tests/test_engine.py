@@ -59,8 +59,8 @@ def test_options_reach_nested_fields_and_others_are_refused():
 
 def test_the_paper_protocol_is_the_papers_stated_settings():
     """``--protocol paper``: the compass run with the paper's 10 downhill iterations, one
-    start state per candidate, no step halved and every ring in the composite,
-    everything else as the default; RABBIT's defaults but
+    start state per candidate, no step halved and every ring in the composite (eq. 3,
+    untempered), everything else as the default; RABBIT's defaults but
     for the composite, chosen by the margins as in the paper; the three-link experiment
     has none; it takes no other option."""
     paper = registry.build_config("compass", seed=4, options={"protocol": "paper"})
@@ -70,7 +70,7 @@ def test_the_paper_protocol_is_the_papers_stated_settings():
     assert paper == dataclasses.replace(ours, down_iterations=10,
                                         search=dataclasses.replace(ours.search, starts=1),
                                         composite_choice="every", step_halvings=0,
-                                        step_redraws=0)
+                                        step_redraws=0, composite_betas=())
     assert registry.build_config("rabbit", seed=2, options={"protocol": "paper"}) == \
         dataclasses.replace(registry.build_config("rabbit", seed=2), composite_choice="cover")
     with pytest.raises(InputError, match="no paper protocol"):
