@@ -116,3 +116,10 @@ def test_compass_configurations_of_beta():
     assert compass.CompassConfig.paper().composite_betas == ()
     with pytest.raises(InputError, match="composite_betas"):
         compass.CompassConfig(composite_betas=(2.0, -1.0))
+
+
+def test_the_compass_summary_records_the_ring_temperature():
+    assert compass._ring_beta({"chosen": ["a", "b"]}) == {"ring_beta": 1.0}
+    tried = {"1": 50, "1.5": 54, "2": 56}
+    assert compass._ring_beta({"ring_beta": 2.0, "ring_beta_validation": tried}) == {
+        "ring_beta": 2.0, "ring_beta_validation": tried}

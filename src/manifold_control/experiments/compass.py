@@ -210,11 +210,17 @@ class CompassExperiment(engine.Experiment):
                     "rule": res.composite.metadata["info"]["choice_rule"],
                     "validation": {k: c["crossed"] for k, c in res.candidates.items()},
                     "validation_terrains": res.candidates[next(iter(res.candidates))]["n"],
-                    "ring_beta": res.composite.metadata["info"].get("ring_beta", 1.0),
-                    **{k: v for k, v in res.composite.metadata["info"].items()
-                       if k == "ring_beta_validation"}}),
+                    **_ring_beta(res.composite.metadata["info"])}),
             "rough_terrain_descent_stats": res.trials.get("descent_stats"),
             "branches_stopped": res.stopped}
+
+
+def _ring_beta(info: dict) -> dict:
+    """``summary.json``'s record of the composite's ring temperature: ``ring_beta`` (1:
+    eq. 3), and the validation terrains crossed per beta where betas were tried."""
+    tried = info.get("ring_beta_validation")
+    return {"ring_beta": info.get("ring_beta", 1.0),
+            **({} if tried is None else {"ring_beta_validation": tried})}
 
 
 EXPERIMENT = CompassExperiment
