@@ -55,13 +55,15 @@ def test_a_short_training_is_saved_and_scored_on_the_trial_terrains(algo, tmp_pa
 def test_a_stopped_ppo_training_resumes_exactly(tmp_path, monkeypatch):
     """Checkpointed at every rollout, stopped after the first and rerun, PPO ends with the
     very policy and learning curve of a training never stopped, and of one never
-    checkpointed at all."""
+    checkpointed at all; so does one scored along the way (``score_at``)."""
+    from dataclasses import replace
+
     from manifold_control.experiments import baseline
 
     config = baseline.BaselineConfig(model="compass", budget_seconds=5.0, seed=2, n_envs=4,
                                      eval_terrains=1)
 
-    def train(name, rollouts, stop=False):
+    def train(name, rollouts, stop=False, config=config):
         monkeypatch.setattr(baseline, "CHECKPOINT_ROLLOUTS", rollouts)
         out = str(tmp_path / name)
         if stop:
@@ -92,3 +94,28 @@ def test_a_stopped_ppo_training_resumes_exactly(tmp_path, monkeypatch):
         for key in ("trials", "trials_stochastic", "simulated_seconds", "env_steps",
                     "episodes"):
             assert summary[key] == once[key], key
+
+    # scored along the way (``score_at``), the policy after the first rollout past 2
+    # simulated seconds is saved and scored, once also when stopped and resumed, and the
+    # training ends as it would have without the scoring
+    scored_config = replace(config, score_at=(2.0,))
+    for name, stop in (("scored", False), ("scored-resumed", True)):
+        scored, p_scored = train(name, 1, stop=stop, config=scored_config)
+        assert all(np.array_equal(p_scored[k], p_once[k]) for k in p_once)
+        for key in ("trials", "trials_stochastic", "simulated_seconds", "env_steps",
+                    "episodes"):
+            assert scored[key] == once[key], key
+        [mark] = scored["milestones"]
+        assert mark["budget_seconds"] == 2.0 and 200 <= mark["env_steps"] < once["env_steps"]
+        assert mark["simulated_seconds"] == pytest.approx(mark["env_steps"] * 0.01)
+        meta, policy = baseline.load_policy(str(tmp_path / name / mark["policy"]))
+        assert baseline.score_policy(policy, scored_config, meta["action_scale"],
+                                     deterministic=True) == mark["trials"]
+        assert json.loads((tmp_path / name / baseline.MILESTONES).read_text()) == [mark]
+    with pytest.raises(baseline.InputError, match="another configuration"):
+        baseline.run(str(tmp_path / "once"), scored_config, progress=False)
+    with pytest.raises(baseline.InputError, match="between 0 and"):
+        baseline.run(str(tmp_path / "bad"), replace(config, score_at=(5.0,)), progress=False)
+    with pytest.raises(baseline.InputError, match="only a PPO"):
+        baseline.run(str(tmp_path / "bad"), replace(config, algo="sac", score_at=(1.0,)),
+                     progress=False)

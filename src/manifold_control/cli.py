@@ -269,14 +269,18 @@ def cmd_baseline(args: argparse.Namespace) -> None:
     v.check_output_dir(args.out, "--out")
     config = baseline.BaselineConfig(algo=args.algo, model=args.model,
                                      budget_seconds=args.budget_seconds, seed=args.seed,
-                                     n_envs=args.envs, eval_terrains=args.eval_terrains)
+                                     n_envs=args.envs, eval_terrains=args.eval_terrains,
+                                     score_at=tuple(args.score_at))
     data = {"out": args.out, **baseline.run(args.out, config, progress=not args.quiet)}
 
+    def rates(trials: dict) -> str:
+        return ", ".join(f"{k} {t['success_rate']:.0%} of {t['n']}" for k, t in trials.items())
+
     def text(d: dict) -> str:
-        rates = ", ".join(f"{k} {t['success_rate']:.0%} of {t['n']}"
-                          for k, t in d["trials"].items())
+        marks = "".join(f"; after {m['simulated_seconds']:.0f} s: {rates(m['trials'])}"
+                        for m in d.get("milestones", []))
         return (f"{args.algo} on {args.model} written to {d['out']}: {d['simulated_seconds']:.0f} "
-                f"simulated s of training; trial terrains: {rates}; "
+                f"simulated s of training; trial terrains: {rates(d['trials'])}{marks}; "
                 f"{d['wall_s']['total']:.0f} s")
 
     _emit(args, data, text)
@@ -417,6 +421,12 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
                    help="RABBIT: compose an anchor ring (HZD on the terrain's lowest "
                         "incline) with the iteration that crosses the most validation "
                         "terrains, instead of up to three rings chosen greedily on them")
+
+
+def _budgets(text: str) -> list[float]:
+    """``--score-at``: a comma list of budgets of simulated seconds."""
+    parse = v.bounded(0.0, 1e9, low_open=True, what="a budget of simulated seconds")
+    return [parse(part) for part in text.split(",")]
 
 
 def _seeds(text: str) -> list[int]:
@@ -596,6 +606,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes trained at once (one batched rollout per step)")
     p.add_argument("--eval-terrains", type=v.count(1, 10_000, "a terrain count"), default=None,
                    help="walk only the first N trial terrains of each kind (default: all)")
+    p.add_argument("--score-at", type=_budgets, default=(), metavar="S1,S2,...",
+                   help="PPO: also save and score the policy after these simulated seconds "
+                        "of the training (each below --budget-seconds)")
     p.add_argument("--out", default=None,
                    help="run directory (default: runs/baseline-ALGO-MODEL-seedN)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -12,7 +12,11 @@ walks the trained policy (deterministic actions) over the experiment's trial ter
 * ``DIR/summary.json``: success rate and mean distance per trial kind, simulated seconds
   and environment steps used for training, wall time, the configuration;
 * ``DIR/learning_curve.png``: the distance walked per training episode against the
-  simulated seconds of experience.
+  simulated seconds of experience;
+* with ``--score-at S1,S2,...`` (PPO): the policy after ``S1``, ``S2``, ... simulated
+  seconds of the same training too, saved (``DIR/milestones/policy_S.npz``) and scored on
+  the trial terrains (``DIR/milestones.json``, the summary's ``milestones``), so that one
+  long training also gives the shorter budgets' results.
 
 Stable-Baselines3 and torch are an extra: ``pip install "manifold-control[rl]"`` (only
 ``torch==2.13.0`` installs the CPU build on the machines this project is measured on).
@@ -38,6 +42,7 @@ from manifold_control.envs import WalkerEnv
 from manifold_control.envs.episodes import Episodes, draw_terrain
 from manifold_control.envs.policies import evaluate
 from manifold_control.errors import InputError
+from manifold_control.experiments import config as config_mod
 from manifold_control.experiments import registry
 
 SCHEMA = 1
@@ -46,13 +51,16 @@ ALGOS = ("ppo", "sac")
 #: each by default), from which a stopped run resumes exactly
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_ROLLOUTS = 8
+#: the scored milestones of a training (``score_at``), written as each is reached
+MILESTONES = "milestones.json"
 
 
 @dataclass(frozen=True)
 class BaselineConfig:
     """A baseline run: algorithm, walker, budget of simulated seconds, seed, episodes
-    trained at once, the control period, and how many trial terrains of each kind are
-    walked (``None``: all of ``reproduce``'s)."""
+    trained at once, the control period, how many trial terrains of each kind are
+    walked (``None``: all of ``reproduce``'s), and the shorter budgets of simulated
+    seconds after which the policy is also saved and scored (PPO only)."""
 
     algo: str = "ppo"
     model: str = "compass"
@@ -61,6 +69,29 @@ class BaselineConfig:
     n_envs: int = 64
     control_period: float = 0.01
     eval_terrains: int | None = None
+    score_at: tuple[float, ...] = ()
+
+
+def _same_config(stored: dict, config: BaselineConfig) -> bool:
+    """Whether a run directory's ``config.json`` is ``config``; a field it lacks (a
+    directory written before the field existed) counts as the field's default."""
+    expected = json.loads(json.dumps(asdict(config)))
+    defaults = json.loads(json.dumps(asdict(BaselineConfig())))
+    return {k: stored.get(k, defaults[k]) for k in expected} == expected and \
+        set(stored) <= set(expected)
+
+
+def _check_milestones(config: BaselineConfig) -> None:
+    if not config.score_at:
+        return
+    if config.algo != "ppo":
+        raise InputError(f"--score-at: only a PPO training is scored along the way, "
+                         f"not {config.algo}")
+    bad = [m for m in config.score_at if not 0.0 < m < config.budget_seconds]
+    if bad or len(set(config.score_at)) < len(config.score_at):
+        raise InputError(f"--score-at: each budget must be distinct and between 0 and the "
+                         f"--budget-seconds {config.budget_seconds:g}, got "
+                         f"{','.join(f'{m:g}' for m in config.score_at)}")
 
 
 def _sb3():
@@ -262,6 +293,57 @@ def load_policy(path: str):
     return meta, policy
 
 
+class _Milestones:
+    """The budgets of ``config.score_at`` in environment steps, and those already scored
+    (``DIR/milestones.json``, kept across a stopped and resumed training)."""
+
+    def __init__(self, out: str, config: BaselineConfig, limit: float):
+        self.out, self.config, self.limit = out, config, limit
+        self.path = os.path.join(out, MILESTONES)
+        self.done: list[dict] = []
+        if config.score_at and os.path.exists(self.path):
+            self.done = config_mod.load_json(self.path)
+        self.scoring_s = 0.0  # wall seconds spent scoring in this process
+
+    def _pending(self) -> list[tuple[float, int]]:
+        scored = {m["budget_seconds"] for m in self.done}
+        return sorted((s, int(math.ceil(s / self.config.control_period)))
+                      for s in self.config.score_at if s not in scored)
+
+    def next_steps(self) -> int:
+        """The environment steps of the next milestone not scored (a large number when
+        none is left)."""
+        return min((n for _, n in self._pending()), default=2**62)
+
+    def score_reached(self, learner, env) -> None:
+        """Save and score the policy for every milestone the training has reached, with
+        torch's and numpy's global generators put back afterwards: the training goes on
+        as it would have without the scoring."""
+        import torch
+
+        reached = [s for s, n in self._pending() if learner.num_timesteps >= n]
+        if not reached:
+            return
+        t0 = time.perf_counter()
+        torch_rng, numpy_rng = torch.get_rng_state(), np.random.get_state()  # noqa: NPY002
+        os.makedirs(os.path.join(self.out, "milestones"), exist_ok=True)
+        for s in reached:
+            name = os.path.join("milestones", f"policy_{s:g}.npz")
+            _save_policy(os.path.join(self.out, name), learner, self.config, self.limit)
+            self.done.append({
+                "budget_seconds": s, "env_steps": int(learner.num_timesteps),
+                "simulated_seconds": float(env.sim_s), "policy": name,
+                "trials": score_policy(learner.policy, self.config, self.limit,
+                                       deterministic=True),
+                "trials_stochastic": score_policy(learner.policy, self.config, self.limit,
+                                                  deterministic=False)})
+        self.done.sort(key=lambda m: m["budget_seconds"])
+        terrain_mod.write_json_atomic(self.path, self.done)
+        torch.set_rng_state(torch_rng)
+        np.random.set_state(numpy_rng)  # noqa: NPY002
+        self.scoring_s += time.perf_counter() - t0
+
+
 def score_policy(policy, config: BaselineConfig, limit: float, *,
                  deterministic: bool) -> dict:
     """Per kind of trial terrain of the experiment (``reproduce``'s seeds): success rate,
@@ -325,12 +407,13 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
     sb3 = _sb3()
     if config.algo not in ALGOS:
         raise InputError(f"unknown algorithm {config.algo!r} (choose from {', '.join(ALGOS)})")
+    _check_milestones(config)
     experiment = registry.experiment(config.model)
     os.makedirs(out, exist_ok=True)
     cfg_path, summary_path = os.path.join(out, "config.json"), os.path.join(out, "summary.json")
     if os.path.exists(cfg_path):
         with open(cfg_path, encoding="utf-8") as fh:
-            if json.load(fh) != json.loads(json.dumps(asdict(config))):
+            if not _same_config(json.load(fh), config):
                 raise InputError(f"--out {out}: holds a baseline run of another "
                                  "configuration; use another --out")
         if os.path.exists(summary_path):
@@ -364,20 +447,25 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
         segment = CHECKPOINT_ROLLOUTS * n_steps * config.n_envs
         if os.path.exists(ckpt):
             trained_before = _restore(ckpt, learner, env, curve)
+    marks = _Milestones(out, config, limit=env.e.limit)
     from tqdm import tqdm
 
     with tqdm(total=total, initial=min(total, learner.num_timesteps), unit="step",
               desc=f"{config.algo} training", unit_scale=True, file=sys.stderr,
               disable=not progress) as bar:
         while learner.num_timesteps < total:
-            # each call continues the last one exactly (reset_num_timesteps=False)
-            learner.learn(total_timesteps=min(segment, total - learner.num_timesteps),
+            # each call continues the last one exactly (reset_num_timesteps=False); a
+            # milestone ends a call at the first rollout boundary at or past it
+            until = min(total, marks.next_steps())
+            learner.learn(total_timesteps=min(segment, until - learner.num_timesteps),
                           reset_num_timesteps=False, progress_bar=False,
                           callback=_progress_bar(bar))
+            marks.score_reached(learner, env)
             if learner.num_timesteps < total and config.algo == "ppo":
-                _checkpoint(ckpt, learner, env, curve,
-                            trained_before + time.perf_counter() - t0)
-    train_s = trained_before + time.perf_counter() - t0  # over every part
+                _checkpoint(ckpt, learner, env, curve, trained_before
+                            + time.perf_counter() - t0 - marks.scoring_s)
+    # over every part, less the milestones' scoring
+    train_s = trained_before + time.perf_counter() - t0 - marks.scoring_s
     limit = env.e.limit
     _save_policy(os.path.join(out, "policy.npz"), learner, config, limit)
     _learning_curve(os.path.join(out, "learning_curve.png"), curve, config)
@@ -392,6 +480,8 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
                "platform": machine.describe(),
                "wall_s": {"training": train_s,
                           "total": trained_before + time.perf_counter() - t0}}
+    if config.score_at:
+        summary["milestones"] = marks.done
     terrain_mod.write_json_atomic(summary_path, summary)
     if os.path.exists(ckpt):  # the finished run needs it no more
         os.remove(ckpt)
