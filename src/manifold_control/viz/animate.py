@@ -1,4 +1,4 @@
-"""Animated GIFs of walks (matplotlib + Pillow)."""
+"""Animated GIFs of walks (matplotlib draws each frame once, Pillow writes the GIF)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import os
 import jax
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.animation import FuncAnimation, PillowWriter
+from PIL import Image
 
 from manifold_control import terrain as terrain_mod
 
@@ -27,6 +27,8 @@ def walk_gif(result, path: str, *, fps: int = 20, speedup: float = 1.0,
     xs, feet, t = np.asarray(res.dense.x)[keep], np.asarray(res.dense.foot)[keep], t[keep]
     pts = np.asarray(jax.vmap(walker.link_points)(xs)) + feet[:, None, :]
     frames = np.unique(np.searchsorted(t, np.arange(0, t[-1], speedup / fps)))[:max_frames]
+    if frames.size == 0:  # a walk that ends at once: its first state
+        frames = np.zeros(1, dtype=int)
     ground = result.ground.to_arrays()
     # the ground once on a fine grid (one JAX call), then NumPy per frame
     grid_x = np.linspace(pts[..., 0].min() - 2 * window, pts[..., 0].max() + 2 * window,
@@ -60,14 +62,20 @@ def walk_gif(result, path: str, *, fps: int = 20, speedup: float = 1.0,
         ax.set_ylim(here - 0.3 * span_y, here + 0.7 * span_y)
         phi = np.interp(cx, grid_x, grid_phi)
         label.set_text(f"t = {t[k]:.2f} s   incline {phi:+.3f} rad")
-        return line, gline, label
 
-    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+    # each frame drawn once, straight from the canvas (matplotlib's animation writer drew
+    # every frame three times: its tick labels' layout was most of a GIF's cost)
+    images = []
+    for k in frames:
+        draw(k)
+        fig.canvas.draw()
+        images.append(Image.fromarray(np.array(fig.canvas.buffer_rgba())))
+    plt.close(fig)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     tmp = os.path.join(folder, f".tmp-{os.path.basename(path)}")
-    # Pillow's GIF writer loops forever (loop=0)
-    anim.save(tmp, writer=PillowWriter(fps=fps))
-    plt.close(fig)
+    # loop=0: the GIF loops forever
+    images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
+                   duration=int(1000 / fps), loop=0)
     os.replace(tmp, path)
     return path
