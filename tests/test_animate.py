@@ -22,7 +22,7 @@ def test_a_passive_walk_becomes_a_looping_gif(compass, tmp_path):
                         seconds=3.0, name="passive")
     path = tmp_path / "walk.gif"
     assert animate.walk_gif(walk, str(path), fps=10, speedup=2.0) == str(path)
-    assert [f for f in os.listdir(tmp_path)] == ["walk.gif"]  # no temporary file left
+    assert os.listdir(tmp_path) == ["walk.gif"]  # no temporary file left
     with Image.open(path) as gif:
         frames = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(gif)]
         assert gif.info["loop"] == 0 and gif.info["duration"] == 100

@@ -423,10 +423,13 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
                         "terrains, instead of up to three rings chosen greedily on them")
 
 
+#: a budget of simulated seconds of training (``baseline``)
+_budget = v.bounded(0.0, 1e9, low_open=True, what="a budget of simulated seconds")
+
+
 def _budgets(text: str) -> list[float]:
     """``--score-at``: a comma list of budgets of simulated seconds."""
-    parse = v.bounded(0.0, 1e9, low_open=True, what="a budget of simulated seconds")
-    return [parse(part) for part in text.split(",")]
+    return [_budget(part) for part in text.split(",")]
 
 
 def _seeds(text: str) -> list[int]:
@@ -598,9 +601,8 @@ def build_parser() -> argparse.ArgumentParser:
             "(Stable-Baselines3) on a walker's environment and the experiment's trial terrains")
     p.add_argument("algo", choices=("ppo", "sac"))
     p.add_argument("--model", default="compass", choices=registry.experiment_names())
-    p.add_argument("--budget-seconds", type=v.bounded(0.0, 1e9, low_open=True,
-                                                      what="a budget of simulated seconds"),
-                   default=3600.0, help="simulated seconds of training experience")
+    p.add_argument("--budget-seconds", type=_budget, default=3600.0,
+                   help="simulated seconds of training experience")
     p.add_argument("--seed", type=v.seed, default=0)
     p.add_argument("--envs", type=v.count(1, 4096, "an episode count"), default=64,
                    help="episodes trained at once (one batched rollout per step)")

@@ -75,10 +75,8 @@ class BaselineConfig:
 def _same_config(stored: dict, config: BaselineConfig) -> bool:
     """Whether a run directory's ``config.json`` is ``config``; a field it lacks (a
     directory written before the field existed) counts as the field's default."""
-    expected = json.loads(json.dumps(asdict(config)))
     defaults = json.loads(json.dumps(asdict(BaselineConfig())))
-    return {k: stored.get(k, defaults[k]) for k in expected} == expected and \
-        set(stored) <= set(expected)
+    return {**defaults, **stored} == json.loads(json.dumps(asdict(config)))
 
 
 def _check_milestones(config: BaselineConfig) -> None:
