@@ -83,3 +83,65 @@ def test_a_rerun_skips_finished_seeds_and_an_interrupted_sweep_finishes_the_same
     assert os.stat(finished).st_mtime_ns == stamp
     assert _summary(copy, 1) == _summary(out, 1)
     assert _results(resumed) == _results(data)
+
+
+def test_held_out_mfpt_of_a_sweep(local_sweep, tmp_path, capsys):
+    """The held-out check walks the phase's best ring and the composite with the phase's
+    estimator: on the phase's own seed and budget it gives the phase's rows; on other
+    draws, each seed's ratio and the statistics over seeds, cached for a rerun."""
+    from manifold_control.experiments import held_out
+
+    out, _ = local_sweep
+    run = sweep.seed_dir(str(out), 0)
+    summary = json.load(open(os.path.join(run, "summary.json")))
+    cfg = summary["mfpt"]["config"]
+    table = summary["mfpt"]["terrains"]["walk"]
+    for name in (table["best_single"], "composite"):
+        again = held_out.remeasure(run, "walk", name, seed=cfg["seed"],
+                                   stride_budget=cfg["stride_budget"])
+        drop = ("wall_s", "total_s")
+        assert ({k: v for k, v in again.items() if k not in drop}
+                == {k: v for k, v in table["rows"][name].items() if k not in drop})
+    argv = ["mfpt-held-out", str(out), "--falls", "3", "--max-strides", "150", "--json",
+            "--quiet"]
+    assert cli.main(argv) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert [s["seed"] for s in data["seeds"]] == [0, 1]
+    assert data["settings"] == {"seed": 1, "falls": 3, "max_strides": 150}
+    for seed in (0, 1):
+        per_run = json.load(open(os.path.join(sweep.seed_dir(str(out), seed),
+                                              held_out.HELD_OUT_JSON)))
+        for label, t in per_run["terrains"].items():
+            comp, best = t["rows"]["composite"], t["rows"][t["best_single"]]
+            assert t["best_single"] == json.load(open(os.path.join(
+                sweep.seed_dir(str(out), seed), "summary.json")))["mfpt"]["terrains"][
+                    label]["best_single"]
+            for row in (comp, best):  # 3 failures or 150 strides, whichever came first
+                assert row["falls"] >= 3 or 150 <= row["steps"] < 150 + cfg["walks_at_once"]
+            if comp["mfpt"] is not None and best["mfpt"]:
+                assert t["ratio"] == pytest.approx(comp["mfpt"] / best["mfpt"])
+            assert data["seeds"][seed][label]["ratio"] == t["ratio"]
+    st = data["statistics"]["walk"]["ratio"]
+    assert st["n"] + st["undefined"] == 2
+    for page in (os.path.join(run, "report.html"), os.path.join(str(out), "report.html")):
+        assert 'id="mfpt-held-out"' in open(page).read()
+    # a rerun reads the cached estimates and writes the same figures
+    assert cli.main(argv) == 0
+    assert json.loads(capsys.readouterr().out) == data
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--seed", "0"], "another --seed"),
+    (["--falls", "0"], "fall budget"),
+])
+def test_held_out_mfpt_refuses_bad_input(local_sweep, capsys, args, words):
+    out, _ = local_sweep
+    assert cli.main(["mfpt-held-out", str(out), *args, "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and len(err.splitlines()) == 1
+
+
+def test_held_out_mfpt_needs_a_finished_run(tmp_path, capsys):
+    assert cli.main(["mfpt-held-out", str(tmp_path), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "neither a run" in err and len(err.splitlines()) == 1

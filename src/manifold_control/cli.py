@@ -396,6 +396,34 @@ def cmd_mfpt(args: argparse.Namespace) -> None:
     _emit(args, data, text)
 
 
+def cmd_mfpt_held_out(args: argparse.Namespace) -> None:
+    from manifold_control.experiments import held_out
+
+    data = held_out.check(args.dir, held_out.HeldOut(args.seed, args.falls, args.max_strides),
+                          progress=not args.quiet)
+
+    def fmt(x: float | None) -> str:
+        return "undefined" if x is None else f"{x:.3g}x"
+
+    def text(d: dict) -> str:
+        s = d["settings"]
+        head = (f"composite / best single ring, MFPT on held-out draws (terrain seed "
+                f"{s['seed']}, {s['falls']} failures or {s['max_strides']} strides each)")
+        if "statistics" not in d:
+            return "\n".join([head] + [
+                f"{label}: {fmt(t['ratio'])} (the phase's own draws: {fmt(t['phase_ratio'])}; "
+                f"best single {t['best_single']})" for label, t in d["terrains"].items()])
+        lines = [head]
+        for label, st in d["statistics"].items():
+            r, p = st["ratio"], st["phase_ratio"]
+            per = ", ".join(f"{row['seed']}: {fmt(row[label]['ratio'])}" for row in d["seeds"])
+            lines.append(f"{label}: median {fmt(r.get('median'))} over {r['n']} seeds "
+                         f"(the phase's own draws: {fmt(p.get('median'))}); {per}")
+        return "\n".join(lines)
+
+    _emit(args, data, text)
+
+
 # --- parser ----------------------------------------------------------------------------------
 def _experiment_options(p: argparse.ArgumentParser) -> None:
     """The experiment options of ``reproduce`` (and ``sweep``, which passes them on)."""
@@ -543,6 +571,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride-budget", type=v.count(1, 10**9, "a stride budget"), default=None,
                    help="Monte Carlo: stop after this many strides (walks under way count; "
                         "reproducible, unlike --time-budget)")
+    p.add_argument("--fall-budget", type=v.count(1, 10**9, "a fall budget"), default=None,
+                   help="Monte Carlo: stop after this many failures (walks under way count)")
     p.add_argument("--bins", type=v.count(1, 1000, "a bin count"), default=20,
                    help="mesh: terrain bins")
     p.add_argument("--spacing", type=v.bounded(1e-3, 1e3, what="a mesh spacing"),
@@ -552,6 +582,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--convergence", action="store_true",
                    help="mesh: also mesh with spacing halved and bins doubled")
     p.add_argument("--dt", type=v.dt, default=2e-3)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = add("mfpt-held-out", cmd_mfpt_held_out,
+            "a run's (or every seed of a sweep's) MFPT ratio, composite / best single ring, "
+            "on terrain draws apart from those that chose the ring")
+    p.add_argument("dir", metavar="DIR", help="a finished run directory or a sweep directory")
+    p.add_argument("--seed", type=v.seed, default=1,
+                   help="terrain seed of the held-out draws (the MFPT phase's: 0)")
+    p.add_argument("--falls", type=v.count(1, 10**6, "a fall budget"), default=50,
+                   help="failures each estimate walks until")
+    p.add_argument("--max-strides", type=v.count(1, 10**8, "a stride budget"), default=20_000,
+                   help="strides after which an estimate stops short of --falls")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("reproduce", cmd_reproduce, "run one of the paper's experiments end to end")

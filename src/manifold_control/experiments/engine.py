@@ -121,6 +121,26 @@ class MfptConfig:
             raise InputError(f"mfpt.rings must be 'all' or 'chosen', got {self.rings!r}")
 
 
+def mfpt_strides(walker: Any, c: Controller, dt: float, cfg: MfptConfig) -> mfpt_mod.Strides:
+    """The MFPT phase's stride function of controller ``c``: ``cfg.walks_at_once`` walks
+    per compiled batch, one thread."""
+    return mfpt_mod.Strides(walker, c.policy, c.params, dt=dt, chunk=cfg.walks_at_once,
+                            threads=1)
+
+
+def mfpt_estimate(strides: mfpt_mod.Strides, x0: Any, model: st.Model, cfg: MfptConfig, *,
+                  stride_budget: int, seed: int, fall_budget: int | None = None,
+                  start: tuple | None = None) -> dict:
+    """The MFPT phase's estimator: Monte Carlo walks of ``cfg``'s batch and step cap on
+    ``model``'s draws from ``seed``, until ``stride_budget`` strides (or, first,
+    ``fall_budget`` failures) have been walked; ``start``: the settled start, where the
+    caller has it (:func:`manifold_control.analysis.mfpt.estimate`)."""
+    return mfpt_mod.estimate(strides, x0, model, method="montecarlo", walks=10**9,
+                             step_cap=cfg.step_cap, stride_budget=stride_budget,
+                             fall_budget=fall_budget, batch=cfg.walks_at_once, seed=seed,
+                             start=start)
+
+
 @dataclass(frozen=True)
 class RoughTrials:
     """The trials' terrains: the paper's rough terrain (:func:`manifold_control.terrain.rough`),
@@ -717,14 +737,11 @@ class Experiment(rundir.RunDir):
             incline = mfpt_mod.start_incline(model)
             x0 = c.x0 if name != comp.name else min(
                 parts, key=lambda ring: abs(ring.incline - incline)).start_state
-            strides = mfpt_mod.Strides(self.walker, c.policy, c.params, dt=self.config.dt,
-                                       chunk=cfg.walks_at_once, threads=1)
+            strides = mfpt_strides(self.walker, c, self.config.dt, cfg)
             rule = mfpt_mod.start_rule(model, "montecarlo")
             return self.cached_json(os.path.join("measurements", "mfpt", f"{label}_{name}.json"),
-                                    lambda: mfpt_mod.estimate(
-                                        strides, x0, model, method="montecarlo",
-                                        walks=10**9, step_cap=cfg.step_cap,
-                                        stride_budget=budget, batch=cfg.walks_at_once,
+                                    lambda: mfpt_estimate(
+                                        strides, x0, model, cfg, stride_budget=budget,
                                         seed=cfg.seed,
                                         start=settled(name, strides, x0, incline)),
                                     current=lambda d: d.get("start", "mean") == rule)

@@ -483,8 +483,9 @@ def _sweep_html(sweep: dict) -> str:
 
 
 def render(run_dir: str, summary: dict | None, sweep: dict | None = None,
-           trials: dict | None = None) -> str:
-    """The report's HTML for a directory's ``summary.json`` and/or ``sweep.json``."""
+           trials: dict | None = None, held_out: dict | None = None) -> str:
+    """The report's HTML for a directory's ``summary.json`` and/or ``sweep.json`` (and
+    ``mfpt_held_out.json``, where ``mfpt-held-out`` wrote one)."""
     summary = summary or {}
     sections: list[tuple[str, str, str]] = []
 
@@ -504,6 +505,8 @@ def render(run_dir: str, summary: dict | None, sweep: dict | None = None,
     add("success", "Success over random terrains", lambda: _success_html(summary))
     add("mfpt", "Mean first-passage time",
         lambda: generic(summary["mfpt"]) if summary.get("mfpt") is not None else "")
+    add("mfpt-held-out", "MFPT ratio on held-out terrain draws",
+        lambda: generic(held_out) if held_out else "")
     other = {k: v for k, v in summary.items()
              if k not in _CONSUMED and not k.endswith("_stats") and v is not None}
     add("other", "Other results", lambda: _table(
@@ -545,7 +548,8 @@ def write_report(run_dir: str | os.PathLike) -> str:
         raise InputError(f"{run_dir} holds neither summary.json nor sweep.json: not a run or "
                          "sweep directory (or the run has not finished)")
     trials = _read_json(os.path.join(run_dir, "trials.json"))
-    page = render(run_dir, summary, sweep, trials)
+    page = render(run_dir, summary, sweep, trials,
+                  _read_json(os.path.join(run_dir, "mfpt_held_out.json")))
     path = os.path.join(run_dir, REPORT_NAME)
     fd, tmp = tempfile.mkstemp(dir=run_dir, prefix=".tmp-", suffix=".html")
     try:

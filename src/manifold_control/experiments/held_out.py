@@ -1,0 +1,198 @@
+"""The MFPT ratio on held-out terrain draws: the composite against the best single ring,
+neither chosen nor measured on the draws that chose it.
+
+A run's MFPT phase (:meth:`~manifold_control.experiments.engine.Experiment._mfpt`) measures
+every controller on one set of terrain draws (``MfptConfig.seed``) with a budget of
+strides, and names the best single ring on the same draws: that ring's estimate is the
+largest of some twenty noisy ones, biased high, and the composite's rests on a handful of
+failures. Here the ring the phase chose and the composite walk again, with the phase's
+estimator (:func:`~manifold_control.experiments.engine.mfpt_estimate`: its batch, step cap
+and starts), on draws from another seed, each until ``falls`` failures (at most
+``max_strides`` strides): about the same relative precision, ``1/sqrt(falls)``, for both.
+
+For a sweep directory every finished seed is checked and the ratios are summarised over
+seeds (median, quartiles and bootstrap intervals, :func:`sweep.statistics`). Every estimate
+is cached in the run's ``measurements/mfpt_held_out/``, so a stopped check resumes; the
+directories' ``report.html`` are rewritten with the new section.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from manifold_control import stochastic_terrain as st
+from manifold_control import terrain as terrain_mod
+from manifold_control.analysis import mfpt as mfpt_mod
+from manifold_control.errors import InputError
+from manifold_control.experiments import config as config_mod
+from manifold_control.experiments import engine, sweep, walking
+
+HELD_OUT_JSON = "mfpt_held_out.json"
+SCHEMA = 1
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """The held-out draws (``seed``: of the terrain; the phase's is 0 by default) and the
+    budget of each estimate: ``falls`` failures, at most ``max_strides`` strides."""
+
+    seed: int = 1
+    falls: int = 50
+    max_strides: int = 20_000
+
+    def __post_init__(self) -> None:
+        if self.falls < 1 or self.max_strides < 1:
+            raise InputError(f"the held-out budget needs falls >= 1 and max_strides >= 1, "
+                             f"got {self.falls} and {self.max_strides}")
+
+
+def _summary(run: str) -> dict:
+    path = os.path.join(run, "summary.json")
+    if not os.path.exists(path):
+        raise InputError(f"{run}: no summary.json (not a finished run)")
+    summary = config_mod.load_json(path)
+    tables = (summary.get("mfpt") or {}).get("terrains")
+    if not isinstance(tables, dict) or not tables:
+        raise InputError(f"{run}: its summary.json has no MFPT tables (a run without the MFPT "
+                         "phase)")
+    return summary
+
+
+def remeasure(run: str, label: str, name: str, *, seed: int, stride_budget: int,
+              fall_budget: int | None = None) -> dict:
+    """Controller ``name`` (a ring of ``rings/`` or ``composite``) of finished run ``run``
+    on its MFPT table ``label``'s terrain with draws from ``seed``, by the MFPT phase's
+    estimator and start rule; with the phase's own seed and budget it is the phase's row."""
+    summary = _summary(run)
+    cfg = config_mod.from_dict(engine.MfptConfig, summary["mfpt"]["config"])
+    table = summary["mfpt"]["terrains"].get(label)
+    if table is None:
+        raise InputError(f"{run}: no MFPT table {label!r}")
+    model = st.from_json({**table["terrain"], "seed": seed})
+    path = os.path.join(run, "composite.npz" if name == "composite"
+                        else os.path.join("rings", f"{name}.npz"))
+    walker, policy, params, x0 = walking.load_named_controller(path)
+    near = walking.start_near(path, mfpt_mod.start_incline(model))
+    if near is not None:
+        x0 = near[0]
+    strides = engine.mfpt_strides(walker, engine.Controller(name, policy, params, x0),
+                                  summary["config"]["dt"], cfg)
+    return engine.mfpt_estimate(strides, x0, model, cfg, stride_budget=stride_budget,
+                                seed=seed, fall_budget=fall_budget)
+
+
+def _ratio(comp: dict, best: dict) -> tuple[float | None, list[float | None]]:
+    """composite / best ring, and the ratio of the ends of their 95% intervals (the
+    composite's low end over the ring's high end, and the other way round); None where
+    an end is infinite (no failure seen)."""
+    def div(a: float | None, b: float | None) -> float | None:
+        return None if a is None or b is None or b == 0 else a / b
+    return div(comp["mfpt"], best["mfpt"]), [div(comp["ci_low"], best["ci_high"]),
+                                             div(comp["ci_high"], best["ci_low"])]
+
+
+def check_run(run: str, settings: HeldOut = HeldOut(), *, bar: Any = None) -> dict:
+    """``run/mfpt_held_out.json``: per MFPT table, the phase's best single ring and the
+    composite on the held-out draws, their ratio, and the phase's own ratio beside it."""
+    summary = _summary(run)
+    phase_seed = summary["mfpt"]["config"]["seed"]
+    if settings.seed == phase_seed:
+        raise InputError(f"{run}: its MFPT phase drew terrain seed {phase_seed}; held-out "
+                         "draws need another --seed")
+    out: dict[str, Any] = {}
+    for label, table in summary["mfpt"]["terrains"].items():
+        best, rows = table["best_single"], {}
+        for name in (best, "composite"):
+            rel = os.path.join("measurements", "mfpt_held_out",
+                               f"{label}_{name}_seed{settings.seed}_falls{settings.falls}_"
+                               f"max{settings.max_strides}.json")
+            path = os.path.join(run, rel)
+            if os.path.exists(path):
+                rows[name] = config_mod.load_json(path)
+            else:
+                rows[name] = remeasure(run, label, name, seed=settings.seed,
+                                       stride_budget=settings.max_strides,
+                                       fall_budget=settings.falls)
+                terrain_mod.write_json_atomic(path, rows[name])
+            if bar is not None:
+                bar.update(1)
+        ratio, interval = _ratio(rows["composite"], rows[best])
+        phase = table["rows"]
+        out[label] = {"best_single": best, "chosen_on_seed": phase_seed,
+                      "rows": {k: {f: r[f] for f in ("mfpt", "ci_low", "ci_high", "falls",
+                                                     "steps")} for k, r in rows.items()},
+                      "ratio": ratio, "ratio_interval": interval,
+                      "phase_ratio": _ratio(phase["composite"], phase[best])[0]}
+    data = {"schema": SCHEMA, "experiment": summary["experiment"],
+            "settings": {"seed": settings.seed, "falls": settings.falls,
+                         "max_strides": settings.max_strides}, "terrains": out}
+    terrain_mod.write_json_atomic(os.path.join(run, HELD_OUT_JSON), data)
+    _update_report(run)
+    return data
+
+
+def _update_report(path: str) -> None:
+    """Rewrite ``path/report.html`` with the new file, where the directory has a report's
+    sources (a finished run or sweep)."""
+    from manifold_control.viz import report
+
+    if any(os.path.exists(os.path.join(path, f)) for f in ("summary.json", "sweep.json")):
+        report.write_report(path)
+
+
+def _runs(path: str) -> list[tuple[int | None, str]]:
+    """``[(seed, run directory)]``: ``path`` itself when it is a run, else its finished
+    seeds (a sweep directory)."""
+    if not os.path.isdir(path):
+        raise InputError(f"{path}: no such directory")
+    if os.path.exists(os.path.join(path, "config.json")):
+        return [(None, path)]
+    runs = []
+    for name in sorted(os.listdir(path)):
+        m = sweep._SEED_DIR.match(name)
+        if m and os.path.exists(os.path.join(path, name, "summary.json")):
+            runs.append((int(m.group(1)), os.path.join(path, name)))
+    if not runs:
+        raise InputError(f"{path}: neither a run (config.json) nor a sweep with a finished "
+                         "seed (seed_NNN/summary.json)")
+    return runs
+
+
+def check(path: str, settings: HeldOut = HeldOut(), *, progress: bool = False) -> dict:
+    """Check a run directory, or every finished seed of a sweep directory; for a sweep,
+    ``path/mfpt_held_out.json`` holds each seed's ratios and their statistics over
+    seeds (finite ratios only; ``undefined``: seeds where a controller did not fail)."""
+    runs = _runs(path)
+    for _, run in runs:
+        _summary(run)  # every run readable before any walks
+    n_tables = sum(len(_summary(run)["mfpt"]["terrains"]) for _, run in runs)
+    with tqdm(total=2 * n_tables, desc="held-out MFPT", unit="estimate",
+              disable=not progress) as bar:
+        checked = [(seed, check_run(run, settings, bar=bar)) for seed, run in runs]
+    if runs[0][0] is None:
+        return checked[0][1]
+    per_seed = [{"seed": seed, **{label: {k: t[k] for k in ("best_single", "ratio",
+                                                             "phase_ratio")}
+                                   for label, t in data["terrains"].items()}}
+                for seed, data in checked]
+    stats = {}
+    for label in checked[0][1]["terrains"]:
+        row = {}
+        for key in ("ratio", "phase_ratio"):
+            values = [s[label][key] for s in per_seed if label in s]
+            finite = [v for v in values if v is not None and math.isfinite(v)]
+            row[key] = {**(sweep.statistics(finite, np.random.default_rng(0))
+                           if finite else {"n": 0}),
+                        "undefined": len(values) - len(finite)}
+        stats[label] = row
+    data = {"schema": SCHEMA, "experiment": checked[0][1]["experiment"],
+            "settings": checked[0][1]["settings"], "seeds": per_seed, "statistics": stats}
+    terrain_mod.write_json_atomic(os.path.join(path, HELD_OUT_JSON), data)
+    _update_report(path)
+    return data
