@@ -130,22 +130,6 @@ def test_stride_budget_stops_the_same_walks_every_time():
     assert (a.steps, a.falls, a.walks, a.outcomes) == (b.steps, b.falls, b.walks, b.outcomes)
     assert a.outcomes["budget"] == 64 and a.falls == a.walks - 64 > 10
 
-def test_fall_budget_stops_after_that_many_failures():
-    def run(**budget):
-        return mfpt.walks_until_failure(_bernoulli_step(0.02), np.zeros(1), walks=10**6,
-                                        batch=32, step_cap=10**6, seed=7, **budget)
-    a = run(fall_budget=40)
-    # the check comes before each batched stride: at least 40, less than one batch more
-    assert a.budget_hit and 40 <= a.falls < 40 + 32
-    assert a.outcomes["budget"] == 32 and a.falls == a.walks - 32
-    # the same draws as a longer run, cut where the 40th failure came
-    longer = run(fall_budget=80)
-    assert longer.falls >= 80 and longer.steps > a.steps
-    # a stride budget reached first stops it, with fewer failures
-    capped = run(fall_budget=40, stride_budget=200)
-    assert 200 <= capped.steps < 200 + 32 and capped.falls < 40
-
-
 def _toy_mesh_step(fail_bin=None, limit=np.inf):
     """Stride map x' = 0.5 x + incline on a 1-D state; fails in ``fail_bin``'s incline or
     when |x'| exceeds ``limit``."""

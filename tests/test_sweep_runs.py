@@ -87,8 +87,9 @@ def test_a_rerun_skips_finished_seeds_and_an_interrupted_sweep_finishes_the_same
 
 def test_held_out_mfpt_of_a_sweep(local_sweep, tmp_path, capsys):
     """The held-out check walks the phase's best ring and the composite with the phase's
-    estimator: on the phase's own seed and budget it gives the phase's rows; on other
-    draws, each seed's ratio and the statistics over seeds, cached for a rerun."""
+    estimator: on the phase's own seed it gives the phase's rows; on other draws, each
+    seed's pooled estimates, their ratio and the statistics over seeds, cached."""
+    from manifold_control.analysis import markov
     from manifold_control.experiments import held_out
 
     out, _ = local_sweep
@@ -96,28 +97,33 @@ def test_held_out_mfpt_of_a_sweep(local_sweep, tmp_path, capsys):
     summary = json.load(open(os.path.join(run, "summary.json")))
     cfg = summary["mfpt"]["config"]
     table = summary["mfpt"]["terrains"]["walk"]
+    drop = ("wall_s", "total_s")
     for name in (table["best_single"], "composite"):
-        again = held_out.remeasure(run, "walk", name, seed=cfg["seed"],
-                                   stride_budget=cfg["stride_budget"])
-        drop = ("wall_s", "total_s")
+        again = held_out.remeasure(run, "walk", name, seed=cfg["seed"])
         assert ({k: v for k, v in again.items() if k not in drop}
                 == {k: v for k, v in table["rows"][name].items() if k not in drop})
-    argv = ["mfpt-held-out", str(out), "--falls", "3", "--max-strides", "150", "--json",
-            "--quiet"]
+    argv = ["mfpt-held-out", str(out), "--seeds", "1-2", "--json", "--quiet"]
     assert cli.main(argv) == 0
     data = json.loads(capsys.readouterr().out)
     assert [s["seed"] for s in data["seeds"]] == [0, 1]
-    assert data["settings"] == {"seed": 1, "falls": 3, "max_strides": 150}
+    assert data["settings"] == {"seeds": [1, 2], "stride_budget": cfg["stride_budget"]}
     for seed in (0, 1):
-        per_run = json.load(open(os.path.join(sweep.seed_dir(str(out), seed),
-                                              held_out.HELD_OUT_JSON)))
+        folder = sweep.seed_dir(str(out), seed)
+        per_run = json.load(open(os.path.join(folder, held_out.HELD_OUT_JSON)))
+        phase = json.load(open(os.path.join(folder, "summary.json")))["mfpt"]["terrains"]
         for label, t in per_run["terrains"].items():
-            comp, best = t["rows"]["composite"], t["rows"][t["best_single"]]
-            assert t["best_single"] == json.load(open(os.path.join(
-                sweep.seed_dir(str(out), seed), "summary.json")))["mfpt"]["terrains"][
-                    label]["best_single"]
-            for row in (comp, best):  # 3 failures or 150 strides, whichever came first
-                assert row["falls"] >= 3 or 150 <= row["steps"] < 150 + cfg["walks_at_once"]
+            assert t["best_single"] == phase[label]["best_single"]
+            rows = t["rows"]
+            for row in rows.values():  # the two draws, pooled
+                assert len(row["per_seed"]) == 2
+                assert row["falls"] == sum(r["falls"] for r in row["per_seed"])
+                assert row["steps"] == sum(r["steps"] for r in row["per_seed"])
+                assert all(cfg["stride_budget"] <= r["steps"]
+                           < cfg["stride_budget"] + cfg["walks_at_once"]
+                           for r in row["per_seed"])
+                est = markov.mfpt_interval(row["falls"], row["steps"])[0]
+                assert row["mfpt"] == (None if est == float("inf") else est)
+            comp, best = rows["composite"], rows[t["best_single"]]
             if comp["mfpt"] is not None and best["mfpt"]:
                 assert t["ratio"] == pytest.approx(comp["mfpt"] / best["mfpt"])
             assert data["seeds"][seed][label]["ratio"] == t["ratio"]
@@ -131,8 +137,8 @@ def test_held_out_mfpt_of_a_sweep(local_sweep, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("args, words", [
-    (["--seed", "0"], "another --seed"),
-    (["--falls", "0"], "fall budget"),
+    (["--seeds", "0-2"], "other than the MFPT phase's 0"),
+    (["--seeds", "x"], "--seeds 'x'"),
 ])
 def test_held_out_mfpt_refuses_bad_input(local_sweep, capsys, args, words):
     out, _ = local_sweep

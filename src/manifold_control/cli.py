@@ -397,9 +397,9 @@ def cmd_mfpt(args: argparse.Namespace) -> None:
 
 
 def cmd_mfpt_held_out(args: argparse.Namespace) -> None:
-    from manifold_control.experiments import held_out
+    from manifold_control.experiments import held_out, sweep
 
-    data = held_out.check(args.dir, held_out.HeldOut(args.seed, args.falls, args.max_strides),
+    data = held_out.check(args.dir, tuple(sweep.parse_seeds(args.seeds)),
                           progress=not args.quiet)
 
     def fmt(x: float | None) -> str:
@@ -407,8 +407,8 @@ def cmd_mfpt_held_out(args: argparse.Namespace) -> None:
 
     def text(d: dict) -> str:
         s = d["settings"]
-        head = (f"composite / best single ring, MFPT on held-out draws (terrain seed "
-                f"{s['seed']}, {s['falls']} failures or {s['max_strides']} strides each)")
+        head = (f"composite / best single ring, MFPT on held-out draws (terrain seeds "
+                f"{', '.join(map(str, s['seeds']))}, {s['stride_budget']} strides each)")
         if "statistics" not in d:
             return "\n".join([head] + [
                 f"{label}: {fmt(t['ratio'])} (the phase's own draws: {fmt(t['phase_ratio'])}; "
@@ -571,8 +571,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stride-budget", type=v.count(1, 10**9, "a stride budget"), default=None,
                    help="Monte Carlo: stop after this many strides (walks under way count; "
                         "reproducible, unlike --time-budget)")
-    p.add_argument("--fall-budget", type=v.count(1, 10**9, "a fall budget"), default=None,
-                   help="Monte Carlo: stop after this many failures (walks under way count)")
     p.add_argument("--bins", type=v.count(1, 1000, "a bin count"), default=20,
                    help="mesh: terrain bins")
     p.add_argument("--spacing", type=v.bounded(1e-3, 1e3, what="a mesh spacing"),
@@ -588,12 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
             "a run's (or every seed of a sweep's) MFPT ratio, composite / best single ring, "
             "on terrain draws apart from those that chose the ring")
     p.add_argument("dir", metavar="DIR", help="a finished run directory or a sweep directory")
-    p.add_argument("--seed", type=v.seed, default=1,
-                   help="terrain seed of the held-out draws (the MFPT phase's: 0)")
-    p.add_argument("--falls", type=v.count(1, 10**6, "a fall budget"), default=50,
-                   help="failures each estimate walks until")
-    p.add_argument("--max-strides", type=v.count(1, 10**8, "a stride budget"), default=20_000,
-                   help="strides after which an estimate stops short of --falls")
+    p.add_argument("--seeds", default="1-5",
+                   help="terrain seeds of the held-out draws, pooled (A-B, S or a comma "
+                        "list; the MFPT phase's is 0)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = add("reproduce", cmd_reproduce, "run one of the paper's experiments end to end")

@@ -350,8 +350,7 @@ StepFn = Callable[[np.ndarray, np.ndarray, np.random.Generator], StrideBatch]
 def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
                         step_cap: int, seed: int, reset: Callable | None = None,
                         time_budget: float | None = None, stride_budget: int | None = None,
-                        fall_budget: int | None = None, progress: bool = False,
-                        confidence: float = 0.95) -> MonteCarlo:
+                        progress: bool = False, confidence: float = 0.95) -> MonteCarlo:
     """The Monte Carlo loop, for any stride function ``step(x, feet, rng)``.
 
     ``batch`` walks go at once; a walk ends at its first failed stride or after
@@ -359,12 +358,10 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
     (``reset(slots, rng)`` draws fresh terrain, and may return the walks' own start
     states in place of ``x0``) until ``walks`` walks have started. With
     ``time_budget`` (s) the loop stops when it is spent, with ``stride_budget`` when that
-    many strides have been taken (reproducible, unlike a time budget), with
-    ``fall_budget`` when that many walks have failed (a budget in failures gives every
-    controller about the same relative precision, ``1/sqrt(fall_budget)``, whatever its
-    MFPT); walks under way then count with the strides they took (``budget_hit``; the
-    Poisson rate needs only the failures and the strides walked). All randomness comes
-    from ``numpy.random.default_rng(seed)``.
+    many strides have been taken (reproducible, unlike a time budget); walks under way
+    then count with the strides they took (``budget_hit``; the Poisson rate needs only
+    the failures and the strides walked). All randomness comes from
+    ``numpy.random.default_rng(seed)``.
     """
     from tqdm import tqdm
 
@@ -388,8 +385,7 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
         while active.any():
             spent = steps + int(n_steps[active].sum())
             if ((time_budget is not None and time.perf_counter() - t0 > time_budget)
-                    or (stride_budget is not None and spent >= stride_budget)
-                    or (fall_budget is not None and falls >= fall_budget)):
+                    or (stride_budget is not None and spent >= stride_budget)):
                 budget_hit = True
                 steps += int(n_steps[active].sum())
                 tot_dist += float(dist[active].sum())
@@ -434,8 +430,8 @@ def walks_until_failure(step: StepFn, x0: np.ndarray, *, walks: int, batch: int,
 def monte_carlo(strides: Strides, x0: Any, model: st.Model, *, walks: int = 1024,
                 step_cap: int = 10_000, batch: int = 512, seed: int | None = None,
                 time_budget: float | None = None, stride_budget: int | None = None,
-                fall_budget: int | None = None, progress: bool = False,
-                level_starts: np.ndarray | None = None) -> MonteCarlo:
+                progress: bool = False, level_starts: np.ndarray | None = None
+                ) -> MonteCarlo:
     """Monte Carlo MFPT of a controller from post-impact state ``x0`` on ``model``
     (fresh terrain per walk, seeded by ``seed``, default the model's own; ``batch`` walks
     at a time). ``level_starts`` (``walk`` terrain): one start state per incline level,
@@ -448,7 +444,7 @@ def monte_carlo(strides: Strides, x0: Any, model: st.Model, *, walks: int = 1024
     return walks_until_failure(step, x0, walks=walks, batch=batch, step_cap=step_cap,
                                seed=model.seed if seed is None else seed, reset=grounds.reset,
                                time_budget=time_budget, stride_budget=stride_budget,
-                               fall_budget=fall_budget, progress=progress)
+                               progress=progress)
 
 
 # --- meshed Markov chain ------------------------------------------------------------------
@@ -745,9 +741,8 @@ def start_rule(model: st.Model, method: str) -> str:
 def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh",
              bins: int = 20, spacing: float = 1.0, max_cells: int = 20_000,
              walks: int = 4096, step_cap: int = 10_000, time_budget: float | None = None,
-             stride_budget: int | None = None, fall_budget: int | None = None,
-             batch: int = 512, seed: int | None = None, progress: bool = False,
-             start: tuple[np.ndarray, bool] | None = None) -> dict:
+             stride_budget: int | None = None, batch: int = 512, seed: int | None = None,
+             progress: bool = False, start: tuple[np.ndarray, bool] | None = None) -> dict:
     """One controller's MFPT on ``model`` by ``method`` (``mesh`` or ``montecarlo``),
     from its state settled on the model's mean incline (``settled``: False when a stride
     of the settling failed and the walks start from ``x0`` itself); a JSON-able dict.
@@ -772,8 +767,7 @@ def estimate(strides: Strides, x0: Any, model: st.Model, *, method: str = "mesh"
             extra = {"levels_settled": int(level_ok.sum()), "levels": int(level_ok.size)}
         out = monte_carlo(strides, x, model, walks=walks, step_cap=step_cap, batch=batch,
                           seed=seed, time_budget=time_budget, stride_budget=stride_budget,
-                          fall_budget=fall_budget, progress=progress,
-                          level_starts=level_starts).to_json()
+                          progress=progress, level_starts=level_starts).to_json()
     else:
         raise ValueError(f"unknown MFPT method {method!r} (use 'mesh' or 'montecarlo')")
     return {**out, "start_state": [float(v) for v in x], "settled": ok, "start": rule,

@@ -129,16 +129,14 @@ def mfpt_strides(walker: Any, c: Controller, dt: float, cfg: MfptConfig) -> mfpt
 
 
 def mfpt_estimate(strides: mfpt_mod.Strides, x0: Any, model: st.Model, cfg: MfptConfig, *,
-                  stride_budget: int, seed: int, fall_budget: int | None = None,
-                  start: tuple | None = None) -> dict:
+                  stride_budget: int, seed: int, start: tuple | None = None) -> dict:
     """The MFPT phase's estimator: Monte Carlo walks of ``cfg``'s batch and step cap on
-    ``model``'s draws from ``seed``, until ``stride_budget`` strides (or, first,
-    ``fall_budget`` failures) have been walked; ``start``: the settled start, where the
-    caller has it (:func:`manifold_control.analysis.mfpt.estimate`)."""
+    ``model``'s draws from ``seed``, until ``stride_budget`` strides have been walked;
+    ``start``: the settled start, where the caller has it
+    (:func:`manifold_control.analysis.mfpt.estimate`)."""
     return mfpt_mod.estimate(strides, x0, model, method="montecarlo", walks=10**9,
                              step_cap=cfg.step_cap, stride_budget=stride_budget,
-                             fall_budget=fall_budget, batch=cfg.walks_at_once, seed=seed,
-                             start=start)
+                             batch=cfg.walks_at_once, seed=seed, start=start)
 
 
 @dataclass(frozen=True)

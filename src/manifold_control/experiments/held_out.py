@@ -1,14 +1,17 @@
 """The MFPT ratio on held-out terrain draws: the composite against the best single ring,
-neither chosen nor measured on the draws that chose it.
+neither measured on the draws that chose the ring.
 
 A run's MFPT phase (:meth:`~manifold_control.experiments.engine.Experiment._mfpt`) measures
 every controller on one set of terrain draws (``MfptConfig.seed``) with a budget of
 strides, and names the best single ring on the same draws: that ring's estimate is the
 largest of some twenty noisy ones, biased high, and the composite's rests on a handful of
-failures. Here the ring the phase chose and the composite walk again, with the phase's
-estimator (:func:`~manifold_control.experiments.engine.mfpt_estimate`: its batch, step cap
-and starts), on draws from another seed, each until ``falls`` failures (at most
-``max_strides`` strides): about the same relative precision, ``1/sqrt(falls)``, for both.
+failures. Here the ring the phase chose and the composite walk again with the phase's
+estimator (:func:`~manifold_control.experiments.engine.mfpt_estimate`: its batch, step cap,
+starts and stride budget) on the draws of each of several other terrain seeds, and the
+estimates are pooled (failures and strides summed): the same estimator as the phase's, on
+more and independent draws. (The phase's budget per draw matters: the walks' start
+transient fails more often than their steady state, so a longer budget per draw, or one
+counted in failures, would measure something else; see docs/mfpt.md.)
 
 For a sweep directory every finished seed is checked and the ratios are summarised over
 seeds (median, quartiles and bootstrap intervals, :func:`sweep.statistics`). Every estimate
@@ -20,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,7 @@ from tqdm import tqdm
 
 from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
+from manifold_control.analysis import markov
 from manifold_control.analysis import mfpt as mfpt_mod
 from manifold_control.errors import InputError
 from manifold_control.experiments import config as config_mod
@@ -37,19 +40,8 @@ HELD_OUT_JSON = "mfpt_held_out.json"
 SCHEMA = 1
 
 
-@dataclass(frozen=True)
-class HeldOut:
-    """The held-out draws (``seed``: of the terrain; the phase's is 0 by default) and the
-    budget of each estimate: ``falls`` failures, at most ``max_strides`` strides."""
-
-    seed: int = 1
-    falls: int = 50
-    max_strides: int = 20_000
-
-    def __post_init__(self) -> None:
-        if self.falls < 1 or self.max_strides < 1:
-            raise InputError(f"the held-out budget needs falls >= 1 and max_strides >= 1, "
-                             f"got {self.falls} and {self.max_strides}")
+#: the held-out terrain seeds by default (the MFPT phase draws seed 0)
+SEEDS = (1, 2, 3, 4, 5)
 
 
 def _summary(run: str) -> dict:
@@ -64,11 +56,11 @@ def _summary(run: str) -> dict:
     return summary
 
 
-def remeasure(run: str, label: str, name: str, *, seed: int, stride_budget: int,
-              fall_budget: int | None = None) -> dict:
+def remeasure(run: str, label: str, name: str, *, seed: int) -> dict:
     """Controller ``name`` (a ring of ``rings/`` or ``composite``) of finished run ``run``
     on its MFPT table ``label``'s terrain with draws from ``seed``, by the MFPT phase's
-    estimator and start rule; with the phase's own seed and budget it is the phase's row."""
+    estimator, start rule and stride budget; with the phase's own seed it is the phase's
+    row."""
     summary = _summary(run)
     cfg = config_mod.from_dict(engine.MfptConfig, summary["mfpt"]["config"])
     table = summary["mfpt"]["terrains"].get(label)
@@ -83,8 +75,8 @@ def remeasure(run: str, label: str, name: str, *, seed: int, stride_budget: int,
         x0 = near[0]
     strides = engine.mfpt_strides(walker, engine.Controller(name, policy, params, x0),
                                   summary["config"]["dt"], cfg)
-    return engine.mfpt_estimate(strides, x0, model, cfg, stride_budget=stride_budget,
-                                seed=seed, fall_budget=fall_budget)
+    return engine.mfpt_estimate(strides, x0, model, cfg, stride_budget=cfg.stride_budget,
+                                seed=seed)
 
 
 def _ratio(comp: dict, best: dict) -> tuple[float | None, list[float | None]]:
@@ -97,41 +89,52 @@ def _ratio(comp: dict, best: dict) -> tuple[float | None, list[float | None]]:
                                              div(comp["ci_high"], best["ci_low"])]
 
 
-def check_run(run: str, settings: HeldOut = HeldOut(), *, bar: Any = None) -> dict:
+def _pooled(rows: list[dict]) -> dict:
+    """The estimates of several draws as one: failures and strides summed, the MFPT and
+    its exact Poisson 95% interval from the sums (None where no failure was seen)."""
+    falls, steps = sum(r["falls"] for r in rows), sum(r["steps"] for r in rows)
+    est, lo, hi = markov.mfpt_interval(falls, steps)
+    return {k: (None if math.isinf(v) else v) for k, v in
+            {"mfpt": est, "ci_low": lo, "ci_high": hi}.items()} | {"falls": falls,
+                                                                  "steps": steps}
+
+
+def check_run(run: str, seeds: tuple[int, ...] = SEEDS, *, bar: Any = None) -> dict:
     """``run/mfpt_held_out.json``: per MFPT table, the phase's best single ring and the
-    composite on the held-out draws, their ratio, and the phase's own ratio beside it."""
+    composite on the held-out draws of ``seeds`` (pooled, and per seed), their ratio,
+    and the phase's own ratio beside it."""
     summary = _summary(run)
     phase_seed = summary["mfpt"]["config"]["seed"]
-    if settings.seed == phase_seed:
-        raise InputError(f"{run}: its MFPT phase drew terrain seed {phase_seed}; held-out "
-                         "draws need another --seed")
+    budget = summary["mfpt"]["config"]["stride_budget"]
+    if not seeds or phase_seed in seeds or len(set(seeds)) != len(seeds):
+        raise InputError(f"{run}: held-out draws need distinct terrain seeds other than the "
+                         f"MFPT phase's {phase_seed}, got {list(seeds)}")
     out: dict[str, Any] = {}
     for label, table in summary["mfpt"]["terrains"].items():
         best, rows = table["best_single"], {}
         for name in (best, "composite"):
-            rel = os.path.join("measurements", "mfpt_held_out",
-                               f"{label}_{name}_seed{settings.seed}_falls{settings.falls}_"
-                               f"max{settings.max_strides}.json")
-            path = os.path.join(run, rel)
-            if os.path.exists(path):
-                rows[name] = config_mod.load_json(path)
-            else:
-                rows[name] = remeasure(run, label, name, seed=settings.seed,
-                                       stride_budget=settings.max_strides,
-                                       fall_budget=settings.falls)
-                terrain_mod.write_json_atomic(path, rows[name])
-            if bar is not None:
-                bar.update(1)
+            per_seed = []
+            for seed in seeds:
+                rel = os.path.join("measurements", "mfpt_held_out",
+                                   f"{label}_{name}_seed{seed}_strides{budget}.json")
+                path = os.path.join(run, rel)
+                if os.path.exists(path):
+                    row = config_mod.load_json(path)
+                else:
+                    row = remeasure(run, label, name, seed=seed)
+                    terrain_mod.write_json_atomic(path, row)
+                per_seed.append(row)
+                if bar is not None:
+                    bar.update(1)
+            rows[name] = _pooled(per_seed) | {"per_seed": [
+                {k: r[k] for k in ("mfpt", "falls", "steps")} for r in per_seed]}
         ratio, interval = _ratio(rows["composite"], rows[best])
         phase = table["rows"]
-        out[label] = {"best_single": best, "chosen_on_seed": phase_seed,
-                      "rows": {k: {f: r[f] for f in ("mfpt", "ci_low", "ci_high", "falls",
-                                                     "steps")} for k, r in rows.items()},
+        out[label] = {"best_single": best, "chosen_on_seed": phase_seed, "rows": rows,
                       "ratio": ratio, "ratio_interval": interval,
                       "phase_ratio": _ratio(phase["composite"], phase[best])[0]}
     data = {"schema": SCHEMA, "experiment": summary["experiment"],
-            "settings": {"seed": settings.seed, "falls": settings.falls,
-                         "max_strides": settings.max_strides}, "terrains": out}
+            "settings": {"seeds": list(seeds), "stride_budget": budget}, "terrains": out}
     terrain_mod.write_json_atomic(os.path.join(run, HELD_OUT_JSON), data)
     _update_report(run)
     return data
@@ -164,7 +167,7 @@ def _runs(path: str) -> list[tuple[int | None, str]]:
     return runs
 
 
-def check(path: str, settings: HeldOut = HeldOut(), *, progress: bool = False) -> dict:
+def check(path: str, seeds: tuple[int, ...] = SEEDS, *, progress: bool = False) -> dict:
     """Check a run directory, or every finished seed of a sweep directory; for a sweep,
     ``path/mfpt_held_out.json`` holds each seed's ratios and their statistics over
     seeds (finite ratios only; ``undefined``: seeds where a controller did not fail)."""
@@ -172,9 +175,9 @@ def check(path: str, settings: HeldOut = HeldOut(), *, progress: bool = False) -
     for _, run in runs:
         _summary(run)  # every run readable before any walks
     n_tables = sum(len(_summary(run)["mfpt"]["terrains"]) for _, run in runs)
-    with tqdm(total=2 * n_tables, desc="held-out MFPT", unit="estimate",
+    with tqdm(total=2 * n_tables * len(seeds), desc="held-out MFPT", unit="estimate",
               disable=not progress) as bar:
-        checked = [(seed, check_run(run, settings, bar=bar)) for seed, run in runs]
+        checked = [(seed, check_run(run, seeds, bar=bar)) for seed, run in runs]
     if runs[0][0] is None:
         return checked[0][1]
     per_seed = [{"seed": seed, **{label: {k: t[k] for k in ("best_single", "ratio",
