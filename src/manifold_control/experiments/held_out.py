@@ -56,17 +56,16 @@ def _summary(run: str) -> dict:
     return summary
 
 
-def remeasure(run: str, label: str, name: str, *, seed: int) -> dict:
-    """Controller ``name`` (a ring of ``rings/`` or ``composite``) of finished run ``run``
-    on its MFPT table ``label``'s terrain with draws from ``seed``, by the MFPT phase's
-    estimator, start rule and stride budget; with the phase's own seed it is the phase's
-    row."""
-    summary = _summary(run)
+def _walks(run: str, summary: dict, label: str, name: str) -> Any:
+    """``estimate(seed)``: controller ``name`` (a ring of ``rings/`` or ``composite``) of
+    finished run ``run`` on its MFPT table ``label``'s terrain with draws from ``seed``, by
+    the MFPT phase's estimator, start rule and stride budget; the controller is loaded and
+    its start settled once for every seed."""
     cfg = config_mod.from_dict(engine.MfptConfig, summary["mfpt"]["config"])
     table = summary["mfpt"]["terrains"].get(label)
     if table is None:
         raise InputError(f"{run}: no MFPT table {label!r}")
-    model = st.from_json({**table["terrain"], "seed": seed})
+    model = st.from_json(table["terrain"])
     path = os.path.join(run, "composite.npz" if name == "composite"
                         else os.path.join("rings", f"{name}.npz"))
     walker, policy, params, x0 = walking.load_named_controller(path)
@@ -75,8 +74,18 @@ def remeasure(run: str, label: str, name: str, *, seed: int) -> dict:
         x0 = near[0]
     strides = engine.mfpt_strides(walker, engine.Controller(name, policy, params, x0),
                                   summary["config"]["dt"], cfg)
-    return engine.mfpt_estimate(strides, x0, model, cfg, stride_budget=cfg.stride_budget,
-                                seed=seed)
+    start = mfpt_mod.settled(strides, x0, mfpt_mod.start_incline(model))
+
+    def estimate(seed: int) -> dict:
+        return engine.mfpt_estimate(strides, x0, st.from_json({**table["terrain"],
+                                                                "seed": seed}), cfg,
+                                    stride_budget=cfg.stride_budget, seed=seed, start=start)
+    return estimate
+
+
+def remeasure(run: str, label: str, name: str, *, seed: int) -> dict:
+    """One estimate of :func:`_walks`; with the phase's own seed it is the phase's row."""
+    return _walks(run, _summary(run), label, name)(seed)
 
 
 def _ratio(comp: dict, best: dict) -> tuple[float | None, list[float | None]]:
@@ -113,15 +122,15 @@ def check_run(run: str, seeds: tuple[int, ...] = SEEDS, *, bar: Any = None) -> d
     for label, table in summary["mfpt"]["terrains"].items():
         best, rows = table["best_single"], {}
         for name in (best, "composite"):
-            per_seed = []
+            per_seed, estimate = [], None
             for seed in seeds:
-                rel = os.path.join("measurements", "mfpt_held_out",
-                                   f"{label}_{name}_seed{seed}_strides{budget}.json")
-                path = os.path.join(run, rel)
+                path = os.path.join(run, "measurements", "mfpt_held_out",
+                                    f"{label}_{name}_seed{seed}_strides{budget}.json")
                 if os.path.exists(path):
                     row = config_mod.load_json(path)
                 else:
-                    row = remeasure(run, label, name, seed=seed)
+                    estimate = estimate or _walks(run, summary, label, name)
+                    row = estimate(seed)
                     terrain_mod.write_json_atomic(path, row)
                 per_seed.append(row)
                 if bar is not None:
@@ -171,9 +180,7 @@ def check(path: str, seeds: tuple[int, ...] = SEEDS, *, progress: bool = False) 
     """Check a run directory, or every finished seed of a sweep directory; for a sweep,
     ``path/mfpt_held_out.json`` holds each seed's ratios and their statistics over
     seeds (finite ratios only; ``undefined``: seeds where a controller did not fail)."""
-    runs = _runs(path)
-    for _, run in runs:
-        _summary(run)  # every run readable before any walks
+    runs = _runs(path)  # every run readable before any walks:
     n_tables = sum(len(_summary(run)["mfpt"]["terrains"]) for _, run in runs)
     with tqdm(total=2 * n_tables * len(seeds), desc="held-out MFPT", unit="estimate",
               disable=not progress) as bar:
