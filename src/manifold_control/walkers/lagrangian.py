@@ -31,10 +31,15 @@ Everything is built from ``jax.jvp`` and ``jax.jacfwd``, so every method works u
 ``jit``, ``vmap`` and ``grad``. A chain is a frozen dataclass; it is hashable when its
 ``bodies`` function is (a module-level function or a bound method of a hashable
 object), so it can be a static argument of ``jit``.
+
+A walker made of such a chain subclasses :class:`ChainWalker`: it states its kinematics
+(the chain, the swing foot's position, the legs' relabeling, the input matrix) and
+inherits the mechanics of the walker contract from them.
 """
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -42,6 +47,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array
+
+from manifold_control.walkers import base
 
 #: ``bodies(q) -> (com (B, 2), angle (B,))``
 BodiesFn = Callable[[Array], tuple[Array, Array]]
@@ -298,3 +305,111 @@ class PlanarChain:
             friction_ratio=jnp.abs(tn[0] / tn[1]),
             lift_velocity=axes[1] @ qd_e[q.shape[0]:],
         )
+
+
+@dataclass(frozen=True)
+class ChainWalker(base.Walker):
+    """A walker whose bodies are a :class:`PlanarChain` pinned at the stance foot, in
+    coordinates ``x = [q, qd]``.
+
+    A subclass gives :attr:`chain`, :meth:`contact` (the swing foot from ``q``),
+    :meth:`relabel`, :meth:`~manifold_control.walkers.base.Walker.input_matrix`, an
+    ``armed_margin`` attribute (m) and the walker's own kinematics and fall test; this
+    class derives the rest of the contract from them: Lagrange's equations
+    ``D(q) q̈ + C(q, q̇) q̇ + G(q) = B u``, the energies and angular momentum, the ground
+    reaction, and heel strike as the extended model's impact followed by the relabeling
+    (Westervelt, Grizzle & Koditschek, IEEE TAC 2003, Sec. II-B).
+    """
+
+    @property
+    @abc.abstractmethod
+    def chain(self) -> PlanarChain:
+        """The walker's bodies as a chain pinned at the stance foot."""
+
+    @abc.abstractmethod
+    def contact(self, q: Array) -> Array:
+        """Swing-foot position relative to the stance foot; q: (n_q,) -> (2,)."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def relabel(x: Array) -> Array:
+        """Swap the stance and swing legs' coordinates (rates too); (n,) -> (n,)."""
+
+    @property
+    def gravity(self) -> float:
+        """Gravitational acceleration (m/s²), the chain's."""
+        return self.chain.gravity
+
+    # --- continuous phase -------------------------------------------------------
+    def mass_matrix(self, q: Array) -> Array:
+        """Mass matrix D(q); q: (n_q,) -> (n_q, n_q)."""
+        return self.chain.mass_matrix(q)
+
+    def bias(self, q: Array, qd: Array) -> Array:
+        """C(q, q̇) q̇ + G(q); q, qd: (n_q,) -> (n_q,)."""
+        return self.chain.bias(q, qd)
+
+    def dynamics_terms(self, q: Array, qd: Array) -> tuple[Array, Array]:
+        """D(q) and C(q, q̇) q̇ + G(q) together (one Jacobian for both)."""
+        return self.chain.dynamics_terms(q, qd)
+
+    def dynamics(self, x: Array, u: Array) -> Array:
+        """Single support, D q̈ + C q̇ + G = B u; x: (n,), u: (m,) -> (n,)."""
+        q, qd = x[:self.n_q], x[self.n_q:]
+        qdd = self.chain.accelerations(q, qd, self.input_matrix() @ u)
+        return jnp.concatenate([qd, qdd])
+
+    def body_masses(self) -> Array:
+        """Masses of the chain's bodies (kg), in the order of :meth:`mass_points`."""
+        return jnp.asarray(self.chain.masses)
+
+    def mass_points(self, q: Array) -> Array:
+        """The bodies' centres of mass relative to the stance foot; q: (n_q,) -> (B, 2)."""
+        return self.chain.bodies(q)[0]
+
+    def kinetic_energy(self, x: Array) -> Array:
+        """Kinetic energy (J) of the bodies, translation and rotation; x: (n,) -> ()."""
+        return self.chain.kinetic_energy(x[:self.n_q], x[self.n_q:])
+
+    def potential_energy(self, x: Array) -> Array:
+        """Potential energy (J), the stance foot at height 0; x: (n,) -> ()."""
+        return self.chain.potential_energy(x[:self.n_q])
+
+    def angular_momentum(self, x: Array, point: Array) -> Array:
+        """Angular momentum (z, kg m²/s) about ``point`` (2,), relative to the stance foot."""
+        return self.chain.angular_momentum(x[:self.n_q], x[self.n_q:], point)
+
+    def ground_reaction(self, x: Array, u: Array, incline: float = 0.0) -> Array:
+        """Force of the ground on the stance foot in single support, from the stance-foot
+        rows of the extended model (:meth:`PlanarChain.base_force`).
+
+        Args:
+            x: (n,) state; u: (m,) torques.
+            incline: ground incline (rad), positive uphill, giving the axes.
+
+        Returns:
+            (2,) [tangential, normal] (N); the foot stays put while normal > 0 and
+            |tangential / normal| is below the friction coefficient.
+        """
+        q, qd = x[:self.n_q], x[self.n_q:]
+        qdd = self.dynamics(x, u)[self.n_q:]
+        return ground_axes(incline) @ self.chain.base_force(q, qd, qdd)
+
+    # --- kinematics and discrete phase ------------------------------------------
+    def swing_foot(self, x: Array) -> Array:
+        """Swing-foot position relative to the stance foot; x: (n,) -> (2,)."""
+        return self.contact(x[:self.n_q])
+
+    def armed(self, x: Array) -> Array:
+        """True when the swing foot is more than ``armed_margin`` ahead of the stance foot."""
+        return self.swing_foot(x)[0] > self.armed_margin
+
+    def reset(self, x: Array) -> Array:
+        """Heel strike: impact of the extended model, then :meth:`relabel`."""
+        q = x[:self.n_q]
+        qd_e, _ = self.chain.impact(q, x[self.n_q:], self.contact)
+        return self.relabel(jnp.concatenate([q, qd_e[:self.n_q]]))
+
+    def impact_report(self, x: Array, incline: float = 0.0) -> ImpactReport:
+        """Impulse and lift-off of heel strike at the pre-impact state x: (n,)."""
+        return self.chain.impact_report(x[:self.n_q], x[self.n_q:], self.contact, incline)

@@ -61,7 +61,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from manifold_control.walkers import base
-from manifold_control.walkers.lagrangian import ImpactReport, PlanarChain, ground_axes
+from manifold_control.walkers.lagrangian import ChainWalker, PlanarChain
 
 #: values of :attr:`RabbitParams.inertia_about`
 INERTIA_READINGS = ("joint", "com")
@@ -189,7 +189,7 @@ def _femur_angle(direction: float, knee: float, femur: float, tibia: float) -> f
 
 
 @dataclass(frozen=True)
-class Rabbit(base.Walker):
+class Rabbit(ChainWalker):
     """RABBIT as a :class:`~manifold_control.walkers.base.Walker` (see the module docstring).
 
     Attributes:
@@ -276,9 +276,9 @@ class Rabbit(base.Walker):
             self.params.gravity,
         )
 
-    def swing_foot(self, x: Array) -> Array:
-        """Swing-foot position relative to the stance foot; x: (10,) -> (2,)."""
-        return self._joints(x[:5])[4]
+    def contact(self, q: Array) -> Array:
+        """Swing-foot position relative to the stance foot; q: (5,) -> (2,)."""
+        return self._joints(q)[4]
 
     def hip(self, x: Array) -> tuple[Array, Array]:
         """Hip (where the femurs meet the torso) position and velocity; x: (10,) -> ((2,), (2,))."""
@@ -292,97 +292,16 @@ class Rabbit(base.Walker):
         knee1, hip, top, knee2, foot2 = self._joints(x[:5])
         return jnp.stack([jnp.zeros(2), knee1, hip, top, hip, knee2, foot2])
 
-    # --- continuous phase -------------------------------------------------------
-    def mass_matrix(self, q: Array) -> Array:
-        """Mass matrix D(q); q: (5,) -> (5, 5)."""
-        return self.chain.mass_matrix(q)
-
-    def bias(self, q: Array, qd: Array) -> Array:
-        """C(q, q̇) q̇ + G(q); q, qd: (5,) -> (5,)."""
-        return self.chain.bias(q, qd)
-
-    def dynamics_terms(self, q: Array, qd: Array) -> tuple[Array, Array]:
-        """D(q) (5, 5) and C(q, q̇) q̇ + G(q) (5,) together (one Jacobian for both)."""
-        return self.chain.dynamics_terms(q, qd)
-
+    # --- continuous phase (the rest of the mechanics: lagrangian.ChainWalker) ----
     def input_matrix(self) -> Array:
         """B (5, 4): the hip and knee torques act on q31, q32, q41, q42; none on q1."""
         return jnp.eye(5, 4)
 
-    def dynamics(self, x: Array, u: Array) -> Array:
-        """Single support, D q̈ + C q̇ + G = B u (TAC Sec. II); x: (10,), u: (4,) -> (10,)."""
-        q, qd = x[:5], x[5:]
-        qdd = self.chain.accelerations(q, qd, self.input_matrix() @ u)
-        return jnp.concatenate([qd, qdd])
-
-    @property
-    def gravity(self) -> float:
-        """Gravitational acceleration (m/s²)."""
-        return self.params.gravity
-
-    def body_masses(self) -> Array:
-        """(5,) link masses (kg), in the order of :meth:`mass_points`."""
-        return jnp.asarray(self.chain.masses)
-
-    def mass_points(self, q: Array) -> Array:
-        """Link centres of mass relative to the stance foot; q: (5,) -> (5, 2).
-
-        Order: stance tibia, stance femur, torso, swing femur, swing tibia.
-        """
-        return self._bodies(q)[0]
-
-    def kinetic_energy(self, x: Array) -> Array:
-        """Kinetic energy (J) of the links, translation and rotation; x: (10,) -> ()."""
-        return self.chain.kinetic_energy(x[:5], x[5:])
-
-    def potential_energy(self, x: Array) -> Array:
-        """Potential energy (J), the stance foot at height 0; x: (10,) -> ()."""
-        return self.chain.potential_energy(x[:5])
-
-    def angular_momentum(self, x: Array, point: Array) -> Array:
-        """Angular momentum (kg m²/s) about ``point`` (2,), relative to the stance foot;
-        x: (10,) -> ()."""
-        return self.chain.angular_momentum(x[:5], x[5:], point)
-
-    def ground_reaction(self, x: Array, u: Array, incline: float = 0.0) -> Array:
-        """Force of the ground on the stance foot in single support.
-
-        From the stance-foot rows of the extended model (:meth:`PlanarChain.base_force`).
-
-        Args:
-            x: (10,) state; u: (4,) torques.
-            incline: ground incline (rad), positive uphill, giving the axes.
-
-        Returns:
-            (2,) [tangential, normal] (N); the foot stays put while normal > 0 and
-            |tangential / normal| is below the friction coefficient.
-        """
-        q, qd = x[:5], x[5:]
-        qdd = self.dynamics(x, u)[5:]
-        return ground_axes(incline) @ self.chain.base_force(q, qd, qdd)
-
     # --- discrete phase ---------------------------------------------------------
-    def armed(self, x: Array) -> Array:
-        """True when the swing foot is more than ``armed_margin`` ahead of the stance foot."""
-        return self.swing_foot(x)[0] > self.armed_margin
-
-    def _impact(self, x: Array) -> tuple[Array, Array]:
-        """Extended-model impact at x-: post-impact rates (7,) and impulse (2,) [x, y]."""
-        return self.chain.impact(x[:5], x[5:], lambda q: self._joints(q)[4])
-
     @staticmethod
     def relabel(x: Array) -> Array:
         """Swap stance and swing legs, q31 ↔ q32 and q41 ↔ q42 (rates too); (10,) -> (10,)."""
         return x[jnp.array([1, 0, 3, 2, 4, 6, 5, 8, 7, 9])]
-
-    def reset(self, x: Array) -> Array:
-        """Heel strike: impact of the extended model, then relabeling (TAC Sec. II-B)."""
-        qd_e, _ = self._impact(x)
-        return self.relabel(jnp.concatenate([x[:5], qd_e[:5]]))
-
-    def impact_report(self, x: Array, incline: float = 0.0) -> ImpactReport:
-        """Impulse and lift-off of heel strike at the pre-impact state x: (10,)."""
-        return self.chain.impact_report(x[:5], x[5:], lambda q: self._joints(q)[4], incline)
 
     def fall(self, x: Array, hip_clearance: Array) -> Array:
         """Fall test; returns an outcome code of :mod:`~manifold_control.walkers.base`.

@@ -64,7 +64,7 @@ import jax.numpy as jnp
 from jax import Array
 
 from manifold_control.walkers import base
-from manifold_control.walkers.lagrangian import ImpactReport, PlanarChain, ground_axes
+from manifold_control.walkers.lagrangian import ChainWalker, PlanarChain
 
 #: pre-impact step length (m), forward torso lean (rad) and hip speed (m/s) of
 #: :meth:`ThreeLink.default_state`
@@ -113,7 +113,7 @@ class ThreeLinkParams:
 
 
 @dataclass(frozen=True)
-class ThreeLink(base.Walker):
+class ThreeLink(ChainWalker):
     """The three-link biped as a :class:`~manifold_control.walkers.base.Walker` (see the
     module docstring).
 
@@ -142,14 +142,6 @@ class ThreeLink(base.Walker):
     min_hip_height: float = 0.6
     max_torso_lean: float = 1.0
 
-    @property
-    def n_q(self) -> int:
-        return 3
-
-    @property
-    def gravity(self) -> float:
-        return self.params.g
-
     # --- kinematics -------------------------------------------------------------
     def _points(self, q: Array) -> Array:
         """Hip, torso mass and swing foot relative to the stance foot; q (3,) -> (3, 2)."""
@@ -170,17 +162,9 @@ class ThreeLink(base.Walker):
         p = self.params
         return PlanarChain(self._bodies, (p.m, p.m_hip, p.m_torso, p.m), (0.0,) * 4, p.g)
 
-    def body_masses(self) -> Array:
-        """(4,) masses of :meth:`mass_points` (kg)."""
-        return jnp.asarray(self.chain.masses)
-
-    def mass_points(self, q: Array) -> Array:
-        """(4, 2) positions of the stance leg's, hip's, torso's and swing leg's masses."""
-        return self._bodies(q)[0]
-
-    def swing_foot(self, x: Array) -> Array:
-        """Swing-foot position relative to the stance foot; x: (6,) -> (2,)."""
-        return self._points(x[:3])[2]
+    def contact(self, q: Array) -> Array:
+        """Swing-foot position relative to the stance foot; q: (3,) -> (2,)."""
+        return self._points(q)[2]
 
     def hip(self, x: Array) -> tuple[Array, Array]:
         """Hip position and velocity relative to the stance foot; x: (6,) -> ((2,), (2,))."""
@@ -194,71 +178,16 @@ class ThreeLink(base.Walker):
         hip, torso, foot = self._points(x[:3])
         return jnp.stack([jnp.zeros(2), hip, torso, hip, foot])
 
-    # --- continuous phase -------------------------------------------------------
-    def mass_matrix(self, q: Array) -> Array:
-        """Mass matrix D(q); q: (3,) -> (3, 3)."""
-        return self.chain.mass_matrix(q)
-
-    def bias(self, q: Array, qd: Array) -> Array:
-        """C(q, q̇) q̇ + G(q); q, qd: (3,) -> (3,)."""
-        return self.chain.bias(q, qd)
-
-    def dynamics_terms(self, q: Array, qd: Array) -> tuple[Array, Array]:
-        """D(q) (3, 3) and C(q, q̇) q̇ + G(q) (3,) together (one Jacobian for both)."""
-        return self.chain.dynamics_terms(q, qd)
-
+    # --- continuous phase (the rest of the mechanics: lagrangian.ChainWalker) ----
     def input_matrix(self) -> Array:
         """B (3, 2): the hip torques act on q_st and q_sw; none on q_torso."""
         return jnp.eye(3, 2)
 
-    def dynamics(self, x: Array, u: Array) -> Array:
-        """Single support, D q̈ + C q̇ + G = B u; x: (6,), u: (2,) -> (6,)."""
-        q, qd = x[:3], x[3:]
-        return jnp.concatenate([qd, self.chain.accelerations(q, qd, self.input_matrix() @ u)])
-
-    def kinetic_energy(self, x: Array) -> Array:
-        """Kinetic energy (J); x: (6,) -> ()."""
-        return self.chain.kinetic_energy(x[:3], x[3:])
-
-    def potential_energy(self, x: Array) -> Array:
-        """Potential energy g Σ m y (J), the stance foot at height 0; x: (6,) -> ()."""
-        return self.chain.potential_energy(x[:3])
-
-    def energy(self, x: Array) -> Array:
-        """Kinetic plus potential energy (J); x: (6,) -> ()."""
-        return self.chain.energy(x[:3], x[3:])
-
-    def angular_momentum(self, x: Array, point: Array) -> Array:
-        """Angular momentum (z, kg m²/s) about ``point`` (2,), relative to the stance foot."""
-        return self.chain.angular_momentum(x[:3], x[3:], point)
-
-    def ground_reaction(self, x: Array, u: Array, incline: float = 0.0) -> Array:
-        """Force (2,) [tangential, normal] (N) of the ground on the stance foot in single
-        support (:meth:`PlanarChain.base_force`), axes of a ground of ``incline`` (rad)."""
-        qdd = self.dynamics(x, u)[3:]
-        return ground_axes(incline) @ self.chain.base_force(x[:3], x[3:], qdd)
-
     # --- discrete phase ---------------------------------------------------------
-    def armed(self, x: Array) -> Array:
-        """True when the swing foot is more than ``armed_margin`` ahead of the stance foot."""
-        return self.swing_foot(x)[0] > self.armed_margin
-
-    def _contact(self, q: Array) -> Array:
-        return self._points(q)[2]
-
     @staticmethod
     def relabel(x: Array) -> Array:
         """Swap stance and swing legs, q_st ↔ q_sw (rates too); (6,) -> (6,)."""
         return x[jnp.array([1, 0, 2, 4, 3, 5])]
-
-    def reset(self, x: Array) -> Array:
-        """Heel strike: impact of the extended model, then relabeling."""
-        qd_e, _ = self.chain.impact(x[:3], x[3:], self._contact)
-        return self.relabel(jnp.concatenate([x[:3], qd_e[:3]]))
-
-    def impact_report(self, x: Array, incline: float = 0.0) -> ImpactReport:
-        """Impulse and lift-off of heel strike at the pre-impact state x: (6,)."""
-        return self.chain.impact_report(x[:3], x[3:], self._contact, incline)
 
     def fall(self, x: Array, hip_clearance: Array) -> Array:
         """Fall test; returns an outcome code of :mod:`~manifold_control.walkers.base`.
