@@ -97,18 +97,13 @@ def _posture(q: jax.Array) -> jax.Array:
     return jnp.concatenate([-q[:, 2], -q[:, 3], MAX_TORSO_LEAN - jnp.abs(q[:, 4])])
 
 
-def _weight(walker: Rabbit) -> float:
-    """RABBIT's weight (N)."""
-    return sum(walker.chain.masses) * walker.params.gravity
-
-
 #: RABBIT's gait design (:class:`gait_design.GaitSpec`)
 SPEC = gait_design.GaitSpec(
     model="rabbit (TAC parameters, Set A)",
     start=hand_made_free,
     target_speed=TARGET_SPEED,
     torque_limit=TORQUE_LIMIT,
-    force_scale=_weight(Rabbit()),
+    force_scale=Rabbit().weight,
     max_multiplier=MAX_MULTIPLIER,
     min_theta_dot=MIN_THETA_DOT,
     design_friction=DESIGN_FRICTION,

@@ -69,18 +69,13 @@ def _posture(q: jax.Array) -> jax.Array:
     return MAX_TORSO_LEAN - jnp.abs(q[:, 2])
 
 
-def _weight(walker: ThreeLink) -> float:
-    """The walker's weight (N)."""
-    return float(jnp.sum(walker.body_masses())) * walker.gravity
-
-
 #: the three-link biped's gait design (:class:`gait_design.GaitSpec`)
 SPEC = gait_design.GaitSpec(
     model="threelink (FCDBRL parameters)",
     start=hand_made_free,
     target_speed=TARGET_SPEED,
     torque_limit=TORQUE_LIMIT,
-    force_scale=_weight(ThreeLink()),
+    force_scale=ThreeLink().weight,
     clearance=CLEARANCE,
     clearance_from=CLEARANCE_FROM,
     posture=_posture,

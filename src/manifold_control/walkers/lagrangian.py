@@ -340,6 +340,11 @@ class ChainWalker(base.Walker):
         """Gravitational acceleration (m/s²), the chain's."""
         return self.chain.gravity
 
+    @property
+    def weight(self) -> float:
+        """The walker's weight (N): its bodies' total mass times gravity."""
+        return sum(self.chain.masses) * self.gravity
+
     # --- continuous phase -------------------------------------------------------
     def mass_matrix(self, q: Array) -> Array:
         """Mass matrix D(q); q: (n_q,) -> (n_q, n_q)."""
