@@ -133,9 +133,16 @@ def test_the_vector_environment_steps_every_episode_as_the_plain_one():
     torques = np.array([[0.0], [0.4], [-0.4]])
     for _ in range(120):
         obs, reward, terminated, truncated, info = vec.step(torques)
-        single, r, *_ = one.step(torques[0])
+        single, r, _, _, one_info = one.step(torques[0])
         np.testing.assert_allclose(obs[0], single, rtol=1e-12, atol=1e-13)
         assert reward[0] == pytest.approx(r, rel=1e-12, abs=1e-13)
+        # the vector infos: one array per key of the plain env's info, every mask set
+        assert set(info) == set(one_info) | {f"_{key}" for key in one_info}
+        for key, value in one_info.items():
+            expected = value if isinstance(value, str) else pytest.approx(value, rel=1e-12,
+                                                                          abs=1e-13)
+            assert info[key][0] == expected, key
+            assert info[f"_{key}"].all() and info[key].shape == (3,)
     assert info["steps"][0] >= 1
 
 

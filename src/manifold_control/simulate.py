@@ -508,7 +508,7 @@ def _prepare(walker, policy, params, x0, ground, seconds, foot0, goal_x, options
     differing (:func:`terrain.pad`)."""
     n_steps = int(math.ceil(seconds / options.dt - 1e-9))
     x0 = jnp.asarray(x0, dtype=jnp.float64)
-    ground = terrain_mod.pad(ground, _bucket(int(ground.xs.shape[-1]), 16))
+    ground = terrain_mod.pad(ground, padded_breakpoints(int(ground.xs.shape[-1])))
     limits = None
     if options.early_exit and not options.record:
         limits = limits_for(n_steps, options)
@@ -688,7 +688,7 @@ def first_impacts(walker: base.Walker, policy: Policy, params: Any, x0: Array, *
     options = dataclasses.replace(options, stop_after=0, min_stride=SimOptions.min_stride,
                                   max_impacts=1, record=False, early_exit=True)
     x0 = jnp.asarray(x0, dtype=jnp.float64)
-    grounds = terrain_mod.pad(grounds, _bucket(int(grounds.xs.shape[-1]), 16))
+    grounds = terrain_mod.pad(grounds, padded_breakpoints(int(grounds.xs.shape[-1])))
     foot0 = jnp.broadcast_to(jnp.zeros(2) if foot0 is None else jnp.asarray(foot0, jnp.float64),
                              (x0.shape[0], 2))
     res = _first_impacts_batch(params, x0, grounds, foot0, limits, walker=walker,
@@ -726,9 +726,14 @@ class Piece(NamedTuple):
     last_impact: Array  #: time of the piece's last heel strike (NaN if none)
 
 
+def padded_breakpoints(k: int) -> int:
+    """How many breakpoints a rollout pads a terrain of ``k`` to (a power of two, >= 16)."""
+    return _bucket(k, 16)
+
+
 def pad_ground(ground: terrain_mod.Terrain) -> terrain_mod.Terrain:
-    """``ground`` padded as every rollout pads it (a power of two of breakpoints)."""
-    return terrain_mod.pad(ground, _bucket(int(ground.xs.shape[-1]), 16))
+    """``ground`` padded as every rollout pads it (:func:`padded_breakpoints`)."""
+    return terrain_mod.pad(ground, padded_breakpoints(int(ground.xs.shape[-1])))
 
 
 @functools.lru_cache(maxsize=64)

@@ -151,14 +151,19 @@ class TileTerrain:
         """Horizontal position of the end of the last tile."""
         return float(sum(t.length for t in self.tiles))
 
-    def to_arrays(self) -> Terrain:
-        """Breakpoints of the run-up and every tile (ground continuous, run-up flat)."""
+    def breakpoints(self) -> tuple[np.ndarray, np.ndarray]:
+        """Breakpoints ``(xs, ys)`` of the run-up and every tile (ground continuous,
+        run-up flat), as NumPy arrays."""
         xs = [-self.runup - 1.0, 0.0]
         ys = [0.0, 0.0]
         for t in self.tiles:
             xs.append(xs[-1] + t.length)
             ys.append(ys[-1] + t.length * math.tan(t.incline))
-        return Terrain(jnp.asarray(xs), jnp.asarray(ys))
+        return np.asarray(xs), np.asarray(ys)
+
+    def to_arrays(self) -> Terrain:
+        """:meth:`breakpoints` as a :class:`Terrain` of JAX arrays."""
+        return Terrain(*(jnp.asarray(a) for a in self.breakpoints()))
 
     def to_json(self) -> dict:
         out = {

@@ -25,6 +25,8 @@ from manifold_control.envs import specs
 
 #: outcomes that end an episode (terminated)
 FAILURES = ("fall", "backwards", "diverged", "no_impact")
+#: outcome names by code
+_OUTCOMES = np.array(walkers.base.OUTCOME_NAMES, dtype=object)
 
 
 @dataclass(frozen=True)
@@ -68,18 +70,32 @@ class Episodes:
         self.foot = np.zeros((n, 2))
         self.t, self.t_last = np.zeros(n), np.zeros(n)
         self.steps = np.zeros(n, dtype=np.int64)
-        self.outcome = ["running"] * n
+        self.outcome = np.full(n, "running", dtype=object)
         self.grounds: list[terrain_mod.TileTerrain | None] = [None] * n
+        # per episode, from its terrain (:meth:`index_grounds`): where it starts and ends,
+        # and its tiles' far edges and inclines
+        self._start_x, self._end_x = np.zeros(n), np.zeros(n)
+        self._edges: list[np.ndarray] = [np.zeros(0)] * n
+        self._inclines: list[np.ndarray] = [np.zeros(0)] * n
         self._xs = self._ys = None  # (n, K) padded breakpoints of every episode's terrain
         self._device_ground = None
+
+    def index_grounds(self, episodes: Any = None) -> None:
+        """Read the start, end and tiles of the ``episodes``' terrains (default: all) from
+        :attr:`grounds`, once per terrain instead of at every step."""
+        for i in range(self.n) if episodes is None else episodes:
+            ground = self.grounds[i]
+            self._start_x[i], self._end_x[i] = ground.start_x, ground.end_x
+            self._edges[i] = np.cumsum([tile.length for tile in ground.tiles])
+            self._inclines[i] = np.array([tile.incline for tile in ground.tiles])
 
     def begin(self, i: int, ground: terrain_mod.TileTerrain, state: Any = None) -> None:
         """Episode ``i`` starts on ``ground`` at its run-up, in ``state`` (default: the
         spec's start state)."""
         self.grounds[i] = ground
-        arrays = ground.to_arrays()
-        xs, ys = np.asarray(arrays.xs), np.asarray(arrays.ys)
-        k = simulate.pad_ground(arrays).xs.shape[-1]
+        self.index_grounds([i])
+        xs, ys = ground.breakpoints()
+        k = simulate.padded_breakpoints(xs.size)
         if self._xs is None or k > self._xs.shape[1]:
             width = max(k, 0 if self._xs is None else self._xs.shape[1])
             old_xs, old_ys = self._xs, self._ys
@@ -113,37 +129,42 @@ class Episodes:
         self.steps = self.steps + res.n_impacts
         self.x, self.foot = np.array(res.x), np.array(res.foot)
         reward = np.array(res.value)
-        terminated = np.zeros(self.n, bool)
-        truncated = np.zeros(self.n, bool)
-        for i in range(self.n):
-            name = simulate.outcome_name(res.outcome[i])
-            if name == "success" and self.t[i] - self.t_last[i] > self.options.max_step_time:
-                name = "no_impact"
-            if name in FAILURES:
-                terminated[i], self.outcome[i] = True, name
-                reward[i] -= self.fall_penalty
-            elif self.foot[i, 0] >= self.grounds[i].end_x:
-                truncated[i], self.outcome[i] = True, "success"
-            elif self.t[i] >= self.time_limit - 0.5 * self.dt:
-                truncated[i], self.outcome[i] = True, "time_limit"
+        names = _OUTCOMES[np.asarray(res.outcome)]
+        stalled = (names == "success") & (self.t - self.t_last > self.options.max_step_time)
+        names[stalled] = "no_impact"
+        terminated = np.isin(names, FAILURES)
+        reward[terminated] -= self.fall_penalty
+        arrived = ~terminated & (self.foot[:, 0] >= self._end_x)
+        timed_out = ~terminated & ~arrived & (self.t >= self.time_limit - 0.5 * self.dt)
+        self.outcome[terminated] = names[terminated]
+        self.outcome[arrived], self.outcome[timed_out] = "success", "time_limit"
+        truncated = arrived | timed_out
         return reward, terminated, truncated
 
     def incline(self, i: int) -> float:
         """The incline of the tile under episode ``i``'s stance foot (the run-up: 0)."""
-        x, edge = float(self.foot[i, 0]), 0.0
+        x = self.foot[i, 0]
         if x < 0.0:
             return 0.0
-        for tile in self.grounds[i].tiles:
-            edge += tile.length
-            if x < edge:
-                return tile.incline
-        return self.grounds[i].tiles[-1].incline
+        tile = np.searchsorted(self._edges[i], x, side="right")
+        return float(self._inclines[i][min(tile, self._inclines[i].size - 1)])
+
+    def observations(self) -> np.ndarray:
+        """(n, n_obs): every episode's state (and, observed, its incline)."""
+        if not self.observe_incline:
+            return self.x.copy()
+        return np.column_stack([self.x, [self.incline(i) for i in range(self.n)]])
 
     def observation(self, i: int) -> np.ndarray:
-        obs = self.x[i].copy()
-        return np.append(obs, self.incline(i)) if self.observe_incline else obs
+        return self.observations()[i]
+
+    def infos(self) -> dict[str, np.ndarray]:
+        """Every episode's :meth:`info`, one array per key."""
+        return {"outcome": self.outcome.copy(), "time": self.t.copy(),
+                "distance": self.foot[:, 0] - self._start_x, "steps": self.steps.copy(),
+                "incline": np.array([self.incline(i) for i in range(self.n)])}
 
     def info(self, i: int) -> dict:
         return {"outcome": self.outcome[i], "time": float(self.t[i]),
-                "distance": float(self.foot[i, 0]) - self.grounds[i].start_x,
+                "distance": float(self.foot[i, 0] - self._start_x[i]),
                 "steps": int(self.steps[i]), "incline": self.incline(i)}

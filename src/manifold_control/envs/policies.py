@@ -65,7 +65,7 @@ def evaluate(env, act: Callable[[np.ndarray], Any], terrains: Sequence[terrain_m
         many.begin(i, ground, state)
     running, totals, rows, k = np.ones(n, bool), np.zeros(n), [None] * n, 0
     while running.any() and (max_steps is None or k < max_steps):
-        obs = np.stack([many.observation(i) for i in range(n)])
+        obs = many.observations()
         actions = np.array(np.broadcast_to(np.asarray(act(obs), dtype=np.float64),
                                            (n, many.walker.n_control)))
         actions[~running] = 0.0

@@ -50,13 +50,12 @@ class WalkerVectorEnv(VectorEnv):
         ground = self._fixed or draw_terrain(self.episodes.spec, self._rngs[i])
         self.episodes.begin(i, ground)
 
-    def _observations(self) -> np.ndarray:
-        return np.stack([self.episodes.observation(i) for i in range(self.num_envs)])
-
     def _infos(self) -> dict:
+        """Gymnasium's vector infos: every key of the episodes' infos, and its mask ``_key``
+        (every episode has every key)."""
         infos: dict = {}
-        for i in range(self.num_envs):
-            infos = self._add_info(infos, self.episodes.info(i), i)
+        for key, values in self.episodes.infos().items():
+            infos[key], infos[f"_{key}"] = values, np.ones(self.num_envs, bool)
         return infos
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None):
@@ -69,7 +68,7 @@ class WalkerVectorEnv(VectorEnv):
         for i in range(self.num_envs):
             self._begin(i)
         self._ended[:] = False
-        return self._observations(), self._infos()
+        return self.episodes.observations(), self._infos()
 
     def step(self, actions):
         reward, terminated, truncated = self.episodes.step(actions)
@@ -77,4 +76,4 @@ class WalkerVectorEnv(VectorEnv):
             self._begin(int(i))
             reward[i], terminated[i], truncated[i] = 0.0, False, False
         self._ended = terminated | truncated
-        return self._observations(), reward, terminated, truncated, self._infos()
+        return self.episodes.observations(), reward, terminated, truncated, self._infos()

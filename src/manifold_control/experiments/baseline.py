@@ -123,8 +123,7 @@ def _vec_env(config: BaselineConfig, curve: list):
             self.sim_s = 0.0
 
         def _obs(self):
-            return np.stack([self.e.observation(i) for i in range(self.num_envs)]).astype(
-                np.float32)
+            return self.e.observations().astype(np.float32)
 
         def reset(self):
             for i in range(self.num_envs):
@@ -241,8 +240,9 @@ def _restore(path: str, learner, env, curve: list) -> float:
     np.random.set_state((name, arrays["numpy_rng_keys"], pos, has_gauss, cached))  # noqa: NPY002
     e = env.e
     e.grounds = [terrain_mod.from_json(g) for g in meta["grounds"]]
+    e.index_grounds()
     e.x, e.foot, e.t, e.t_last = arrays["x"], arrays["foot"], arrays["t"], arrays["t_last"]
-    e.steps, e.outcome = arrays["steps"], list(meta["outcome"])
+    e.steps, e.outcome = arrays["steps"], np.array(meta["outcome"], dtype=object)
     e._xs, e._ys, e._device_ground = arrays["xs"], arrays["ys"], None
     for r, state in zip(env.rngs, meta["env_rngs"], strict=True):
         r.bit_generator.state = state
