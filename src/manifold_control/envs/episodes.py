@@ -80,21 +80,26 @@ class Episodes:
         self._xs = self._ys = None  # (n, K) padded breakpoints of every episode's terrain
         self._device_ground = None
 
-    def index_grounds(self, episodes: Any = None) -> None:
-        """Read the start, end and tiles of the ``episodes``' terrains (default: all) from
-        :attr:`grounds`, once per terrain instead of at every step."""
-        for i in range(self.n) if episodes is None else episodes:
-            ground = self.grounds[i]
-            self._start_x[i], self._end_x[i] = ground.start_x, ground.end_x
-            self._edges[i] = np.cumsum([tile.length for tile in ground.tiles])
-            self._inclines[i] = np.array([tile.incline for tile in ground.tiles])
+    def index_grounds(self) -> None:
+        """Read every episode's terrain of :attr:`grounds` (:meth:`_index`)."""
+        for i in range(self.n):
+            self._index(i)
+
+    def _index(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Read episode ``i``'s terrain once, instead of at every step: where it starts
+        and ends, its tiles' far edges and inclines; returns its breakpoints."""
+        ground = self.grounds[i]
+        xs, ys = ground.breakpoints()  # run-up start, tile 0's near edge, the far edges
+        self._start_x[i], self._end_x[i] = ground.start_x, ground.end_x
+        self._edges[i] = xs[2:]
+        self._inclines[i] = np.array([tile.incline for tile in ground.tiles])
+        return xs, ys
 
     def begin(self, i: int, ground: terrain_mod.TileTerrain, state: Any = None) -> None:
         """Episode ``i`` starts on ``ground`` at its run-up, in ``state`` (default: the
         spec's start state)."""
         self.grounds[i] = ground
-        self.index_grounds([i])
-        xs, ys = ground.breakpoints()
+        xs, ys = self._index(i)
         k = simulate.padded_breakpoints(xs.size)
         if self._xs is None or k > self._xs.shape[1]:
             width = max(k, 0 if self._xs is None else self._xs.shape[1])
@@ -158,13 +163,14 @@ class Episodes:
     def observation(self, i: int) -> np.ndarray:
         return self.observations()[i]
 
-    def infos(self) -> dict[str, np.ndarray]:
-        """Every episode's :meth:`info`, one array per key."""
-        return {"outcome": self.outcome.copy(), "time": self.t.copy(),
-                "distance": self.foot[:, 0] - self._start_x, "steps": self.steps.copy(),
-                "incline": np.array([self.incline(i) for i in range(self.n)])}
+    def infos(self, episodes: Any = slice(None)) -> dict[str, np.ndarray]:
+        """The ``episodes``' (default: every episode's) outcome, clock, distance from the
+        start, heel strikes and incline, one array per key."""
+        idx = np.arange(self.n)[episodes]
+        return {"outcome": self.outcome[idx], "time": self.t[idx],
+                "distance": self.foot[idx, 0] - self._start_x[idx], "steps": self.steps[idx],
+                "incline": np.array([self.incline(i) for i in idx])}
 
     def info(self, i: int) -> dict:
-        return {"outcome": self.outcome[i], "time": float(self.t[i]),
-                "distance": float(self.foot[i, 0] - self._start_x[i]),
-                "steps": int(self.steps[i]), "incline": self.incline(i)}
+        """Episode ``i``'s :meth:`infos`, as Python values."""
+        return {key: values.item() for key, values in self.infos([i]).items()}

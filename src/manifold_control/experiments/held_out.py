@@ -108,11 +108,12 @@ def _pooled(rows: list[dict]) -> dict:
                                                                   "steps": steps}
 
 
-def check_run(run: str, seeds: tuple[int, ...] = SEEDS, *, bar: Any = None) -> dict:
+def check_run(run: str, seeds: tuple[int, ...] = SEEDS, *, bar: Any = None,
+              summary: dict | None = None) -> dict:
     """``run/mfpt_held_out.json``: per MFPT table, the phase's best single ring and the
     composite on the held-out draws of ``seeds`` (pooled, and per seed), their ratio,
-    and the phase's own ratio beside it."""
-    summary = _summary(run)
+    and the phase's own ratio beside it. ``summary``: the run's, when already read."""
+    summary = _summary(run) if summary is None else summary
     phase_seed = summary["mfpt"]["config"]["seed"]
     budget = summary["mfpt"]["config"]["stride_budget"]
     if not seeds or phase_seed in seeds or len(set(seeds)) != len(seeds):
@@ -180,11 +181,13 @@ def check(path: str, seeds: tuple[int, ...] = SEEDS, *, progress: bool = False) 
     """Check a run directory, or every finished seed of a sweep directory; for a sweep,
     ``path/mfpt_held_out.json`` holds each seed's ratios and their statistics over
     seeds (finite ratios only; ``undefined``: seeds where a controller did not fail)."""
-    runs = _runs(path)  # every run readable before any walks:
-    n_tables = sum(len(_summary(run)["mfpt"]["terrains"]) for _, run in runs)
+    runs = _runs(path)
+    summaries = [_summary(run) for _, run in runs]  # every run readable before any walks
+    n_tables = sum(len(s["mfpt"]["terrains"]) for s in summaries)
     with tqdm(total=2 * n_tables * len(seeds), desc="held-out MFPT", unit="estimate",
               disable=not progress) as bar:
-        checked = [(seed, check_run(run, seeds, bar=bar)) for seed, run in runs]
+        checked = [(seed, check_run(run, seeds, bar=bar, summary=summary))
+                   for (seed, run), summary in zip(runs, summaries, strict=True)]
     if runs[0][0] is None:
         return checked[0][1]
     per_seed = [{"seed": seed, **{label: {k: t[k] for k in ("best_single", "ratio",
