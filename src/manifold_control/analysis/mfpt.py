@@ -572,7 +572,7 @@ def _add_far(trees: dict, scaled: np.ndarray, level: np.ndarray,
     return (np.asarray(keep_s).reshape(-1, n), np.asarray(keep_l, dtype=int))
 
 
-def _one_stride_spread(landings: np.ndarray, prob: np.ndarray) -> np.ndarray:
+def one_stride_spread(landings: np.ndarray, prob: np.ndarray) -> np.ndarray:
     """Per-coordinate std of the landings of one stride under the terrain distribution
     (the mesh's scale; floored at 1e-3 of the largest, 1 where nothing landed)."""
     if landings.shape[0] < 2 or prob.sum() <= 0:
@@ -583,28 +583,33 @@ def _one_stride_spread(landings: np.ndarray, prob: np.ndarray) -> np.ndarray:
     return np.maximum(spread, 1e-3 * max(float(spread.max()), 1e-12))
 
 
-def grow_mesh(step: MeshStepFn, x0: np.ndarray, bins: TerrainBins, *, spacing: float,
-              scale: np.ndarray | None = None, max_cells: int = 20_000,
-              max_rounds: int = 200, progress: bool = False) -> Mesh:
-    """Saglam & Byl's mesh for any batched stride ``step(x, before, after, at)``.
+@dataclass
+class Grown:
+    """A grown mesh before its chain: the points, and every point's landing per bin."""
 
-    Starts from ``x0`` at every incline level; each round strides from every new point
-    for every bin of its level and adds the far landings (scaled by ``scale``, default
-    the one-stride spread from ``x0`` on the most likely start level,
-    :func:`_one_stride_spread`) until a round adds
-    none (or ``max_cells`` / ``max_rounds`` is reached: ``capped``). Then builds and
-    solves the chain, each landing going to the nearest mesh point of its level.
-    (Snapping a landing to its cell adds a rounding error of up to ``spacing`` to every
-    stride, i.e. extra noise: the mesh MFPT is biased low when the spacing is not small
-    against the one-stride spread.)
-    """
+    pts: np.ndarray  #: (N, n) mesh points
+    lvl: np.ndarray  #: (N,) their incline levels
+    x: np.ndarray  #: (N, M, n) landing of each (point, bin); NaN where the stride failed
+    ok: np.ndarray  #: (N, M) the stride succeeded (and the bin is not padding)
+    lv: np.ndarray  #: (N, M) level of the landing
+    dx: np.ndarray  #: (N, M) stance-foot advance
+    scale: np.ndarray
+    rounds: int
+    history: list
+    capped: bool
+    sim_s: float
+
+
+def grow_points(step: MeshStepFn, starts: np.ndarray, bins: TerrainBins, *, spacing: float,
+          scale: np.ndarray | None, max_cells: int, max_rounds: int,
+          progress: bool) -> Grown:
+    """The rounds of :func:`grow_mesh` from every row of ``starts`` (S, n) at every level."""
     from tqdm import tqdm
 
-    t0 = time.perf_counter()
     sim_s = 0.0
     n_lv, m = bins.prob.shape
-    pts = np.tile(np.asarray(x0, float), (n_lv, 1))
-    lvl = np.arange(n_lv)
+    pts = np.tile(starts, (n_lv, 1))
+    lvl = np.repeat(np.arange(n_lv), starts.shape[0])
     land_x = np.zeros((0, m, pts.shape[1]))
     land_ok = np.zeros((0, m), bool)
     land_lv = np.zeros((0, m), int)
@@ -638,7 +643,7 @@ def grow_mesh(step: MeshStepFn, x0: np.ndarray, bins: TerrainBins, *, spacing: f
             done = pts.shape[0]
             if scale is None:  # one level's spread (levels apart differ by their inclines)
                 one = ok & (lv == int(np.argmax(bins.start)))
-                scale = _one_stride_spread(xs[one], bins.prob[lv, pairs_j][one])
+                scale = one_stride_spread(xs[one], bins.prob[lv, pairs_j][one])
             scaled = xs[ok] / scale
             trees = {k: cKDTree(pts[lvl == k] / scale) for k in np.unique(lvl)}
             add_s, add_l = _add_far(trees, scaled, nxt[ok], spacing)
@@ -655,44 +660,79 @@ def grow_mesh(step: MeshStepFn, x0: np.ndarray, bins: TerrainBins, *, spacing: f
                 capped = True
                 break
     # drop the points never expanded (capped runs): their landings go to the nearest kept
-    pts, lvl = pts[:done], lvl[:done]
-    n = done
-    trees = {k: cKDTree(pts[lvl == k] / scale) for k in np.unique(lvl)}
-    index_of = {k: np.nonzero(lvl == k)[0] for k in np.unique(lvl)}
-    prob = bins.prob[lvl]
+    return Grown(pts[:done], lvl[:done], land_x, land_ok, land_lv, land_dx,
+                  np.asarray(scale), rounds, history, capped, sim_s)
+
+
+def transitions(g: Grown, prob: np.ndarray, cols: slice = slice(None)
+                 ) -> tuple[sp.csr_matrix, np.ndarray]:
+    """The chain of a grown mesh over the bin columns ``cols`` (bin probabilities ``prob``
+    (L, M) per level): each landing goes to the nearest mesh point of its level. Returns
+    the transient block Q (N, N) and the mean advance per stride from each cell."""
+    n = g.pts.shape[0]
+    x, ok, lv, dx = g.x[:, cols], g.ok[:, cols], g.lv[:, cols], g.dx[:, cols]
+    m = ok.shape[1]
+    trees = {k: cKDTree(g.pts[g.lvl == k] / g.scale) for k in np.unique(g.lvl)}
+    index_of = {k: np.nonzero(g.lvl == k)[0] for k in np.unique(g.lvl)}
+    p = prob[g.lvl]
     rows_all = np.repeat(np.arange(n), m).reshape(n, m)
     target = np.zeros((n, m), dtype=int)
     for k, tree in trees.items():
-        sel = land_ok & (land_lv == k)
+        sel = ok & (lv == k)
         if sel.any():
-            target[sel] = index_of[k][tree.query(land_x[sel] / scale, k=1)[1]]
-    q = sp.csr_matrix((prob[land_ok], (rows_all[land_ok], target[land_ok])), shape=(n, n))
+            target[sel] = index_of[k][tree.query(x[sel] / g.scale, k=1)[1]]
+    q = sp.csr_matrix((p[ok], (rows_all[ok], target[ok])), shape=(n, n))
+    return q, np.sum(p * np.where(ok, dx, 0.0), axis=1)
+
+
+def grow_mesh(step: MeshStepFn, x0: np.ndarray, bins: TerrainBins, *, spacing: float,
+              scale: np.ndarray | None = None, max_cells: int = 20_000,
+              max_rounds: int = 200, progress: bool = False) -> Mesh:
+    """Saglam & Byl's mesh for any batched stride ``step(x, before, after, at)``.
+
+    Starts from ``x0`` at every incline level; each round strides from every new point
+    for every bin of its level and adds the far landings (scaled by ``scale``, default
+    the one-stride spread from ``x0`` on the most likely start level,
+    :func:`one_stride_spread`) until a round adds
+    none (or ``max_cells`` / ``max_rounds`` is reached: ``capped``). Then builds and
+    solves the chain, each landing going to the nearest mesh point of its level.
+    (Snapping a landing to its cell adds a rounding error of up to ``spacing`` to every
+    stride, i.e. extra noise: the mesh MFPT is biased low when the spacing is not small
+    against the one-stride spread.)
+    """
+    t0 = time.perf_counter()
+    g = grow_points(step, np.asarray(x0, float)[None], bins, spacing=spacing, scale=scale,
+              max_cells=max_cells, max_rounds=max_rounds, progress=progress)
+    q, step_len = transitions(g, bins.prob)
+    n_lv, m = bins.prob.shape
     fall = 1.0 - np.asarray(q.sum(axis=1)).ravel()
     cell_mfpt = markov.first_passage(q)
-    step_len = np.sum(prob * np.where(land_ok, land_dx, 0.0), axis=1)
     cell_dist = markov.first_passage(q, step_len)
     meta = markov.metastable(q)
     start = bins.start
     mfpt_start = float(np.dot(start, cell_mfpt[:n_lv]))
     dist_start = float(np.dot(start, cell_dist[:n_lv]))
     qsd_step = float(np.dot(meta.distribution, step_len / np.maximum(1.0 - fall, 1e-300)))
-    return Mesh(pts, lvl, q, fall, cell_mfpt, cell_dist, meta.lambda2, meta.mfpt, mfpt_start,
-                dist_start, qsd_step, meta.distribution, spacing, np.asarray(scale), m, rounds,
-                int(sum(h[2] for h in history)), capped, time.perf_counter() - t0, sim_s,
-                history)
+    return Mesh(g.pts, g.lvl, q, fall, cell_mfpt, cell_dist, meta.lambda2, meta.mfpt,
+                mfpt_start, dist_start, qsd_step, meta.distribution, spacing, g.scale, m,
+                g.rounds, int(sum(h[2] for h in g.history)), g.capped,
+                time.perf_counter() - t0, g.sim_s, g.history)
 
 
 def mesh(strides: Strides, x0: Any, model: st.Model, *, bins: int = 20,
          spacing: float = 1.0, scale: np.ndarray | None = None, max_cells: int = 20_000,
          progress: bool = False) -> Mesh:
     """Meshed-chain MFPT of a controller on ``model`` from post-impact state ``x0``."""
-    table = terrain_bins(model, bins)
+    return grow_mesh(mesh_step(strides), np.asarray(x0, float), terrain_bins(model, bins),
+                     spacing=spacing, scale=scale, max_cells=max_cells, progress=progress)
 
+
+def mesh_step(strides: Strides) -> MeshStepFn:
+    """A controller's stride map over mesh points and their bins' grounds (one integrated
+    flow per point, :meth:`Strides.on_grounds`)."""
     def step(x, before, after, at):
         return strides.on_grounds(x, st.stride_ground(before, after, after, at, at + 1.0))
-
-    return grow_mesh(step, np.asarray(x0, float), table, spacing=spacing, scale=scale,
-                     max_cells=max_cells, progress=progress)
+    return step
 
 
 def convergence(strides: Strides, x0: Any, model: st.Model, *, bins: int = 20,

@@ -1,0 +1,170 @@
+"""Switching among controllers by their meshed chains (beyond the paper).
+
+Manifold control mixes its rings into one composite by eq. 3's normalized sum. Saglam &
+Byl ("Meshing hybrid zero dynamics for rough terrain walking", ICRA 2015; "Switching
+policies for metastable walking", CDC 2013) instead *switch*: at every heel strike one
+controller of a set is chosen from the post-impact state, the one that maximizes the
+mean first passage time (MFPT) on the meshed Markov chain of the terrain distribution.
+
+* :func:`grow` meshes the post-impact states reached from every controller's start
+  under *any* of the controllers (one mesh for all of them,
+  :func:`manifold_control.analysis.mfpt.grow_mesh` with the controllers' strides side by
+  side) and gives each controller's transient block ``Q_k`` on it.
+* :func:`best_switching` solves ``m(c) = 1 + max_k (Q_k m)(c)`` by policy iteration
+  (Howard's): evaluate the chosen rows' chain with
+  :func:`manifold_control.analysis.markov.first_passage`, then choose in every cell the
+  controller whose one-stride backup is largest, until no cell changes.
+* :class:`Switched` is the switching controller as a stride function of the Monte Carlo
+  estimator: each row strides under the choice of the mesh cell nearest its state. The
+  lookup ignores the incline level, which the ``walk`` mesh carries in its cells but a
+  walker does not see: the controller stays blind, as the composite is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from manifold_control.analysis import markov
+from manifold_control.analysis import mfpt as mfpt_mod
+
+#: MFPT that stands for "never fails" in the backups (cells whose chain never reaches F)
+_NEVER = 1e12
+
+
+@dataclass
+class SwitchingMesh:
+    """One mesh for several controllers, and each controller's chain on it."""
+
+    states: np.ndarray  #: (N, n) mesh points
+    level: np.ndarray  #: (N,) incline level of each cell
+    scale: np.ndarray  #: the state scaling of the mesh's spacing
+    qs: list[sp.csr_matrix]  #: (N, N) transient block of each controller
+    starts: int  #: the first ``starts * levels`` cells are the starts at every level
+    strides: int
+    capped: bool
+
+
+@dataclass
+class Switching:
+    """The best switching policy on a mesh."""
+
+    choice: np.ndarray  #: (N,) controller chosen in each cell
+    cell_mfpt: np.ndarray  #: (N,) MFPT from each cell under the policy (strides)
+    own_mfpt: np.ndarray  #: (K, N) MFPT from each cell of each controller alone
+    iterations: int
+
+
+def _rows(qs: Sequence[sp.spmatrix], choice: np.ndarray) -> sp.csr_matrix:
+    """The chain that takes row ``c`` of ``qs[choice[c]]``."""
+    return sp.csr_matrix(sum(sp.diags((choice == k).astype(float)) @ q
+                             for k, q in enumerate(qs)))
+
+
+def best_switching(qs: Sequence[sp.spmatrix], *, max_iterations: int = 100) -> Switching:
+    """Policy iteration for the switching policy of largest MFPT from every cell.
+
+    Starts from the controller that alone has the largest MFPT from each cell; a cell
+    changes controller only where another's backup ``1 + Q_k m`` exceeds the present by
+    more than a relative 1e-9 (so round-off cannot make it cycle). Each step can only
+    raise ``m`` (policy improvement), and a finite chain has finitely many policies."""
+    qs = [sp.csr_matrix(q) for q in qs]
+    own = np.stack([markov.first_passage(q) for q in qs])
+    choice = np.argmax(own, axis=0)
+    cells = np.arange(choice.size)
+    for it in range(1, max_iterations + 1):
+        m = markov.first_passage(_rows(qs, choice))
+        capped = np.minimum(m, _NEVER)
+        backup = np.stack([1.0 + q @ capped for q in qs])
+        better = backup.max(axis=0) > backup[choice, cells] * (1 + 1e-9)
+        if not better.any():
+            return Switching(choice, m, own, it)
+        choice = np.where(better, backup.argmax(axis=0), choice)
+    return Switching(choice, markov.first_passage(_rows(qs, choice)), own, max_iterations)
+
+
+def grow(steps: Sequence[mfpt_mod.MeshStepFn], starts: np.ndarray, bins: mfpt_mod.TerrainBins,
+         *, spacing: float, scale: np.ndarray | None = None, max_cells: int = 20_000,
+         max_rounds: int = 200, progress: bool = False) -> SwitchingMesh:
+    """One mesh of the states that controllers ``steps`` reach from ``starts`` (S, n),
+    each start at every level: every new point strides under every controller on every
+    bin of its level, and the far landings of all of them become points
+    (:func:`manifold_control.analysis.mfpt.grow_mesh`'s rule). The default ``scale`` is the
+    median over the controllers of each one's one-stride spread from its own start (row
+    ``k`` of ``starts`` for controller ``k``, where there is one per controller; else the
+    first) on the most likely start level: the spread of all of them together would
+    measure how far apart their cycles lie, not one stride's noise."""
+    k, m = len(steps), bins.prob.shape[1]
+    starts = np.asarray(starts, float)
+    if scale is None:
+        scale = _median_spread(steps, starts, bins)
+    side = dataclasses.replace(bins, **{f: np.tile(getattr(bins, f), (1, k)) for f in
+                                        ("before", "after", "at", "beyond")},
+                               prob=np.tile(bins.prob, (1, k)) / k)
+
+    def step(x, before, after, at):
+        cut = [slice(i * m, (i + 1) * m) for i in range(k)]
+        parts = [dataclasses.astuple(s(x, before[:, c], after[:, c], at[:, c]))
+                 for s, c in zip(steps, cut, strict=True)]
+        return mfpt_mod.StrideBatch(*(np.concatenate(a, axis=1)
+                                      for a in zip(*parts, strict=True)))
+
+    g = mfpt_mod.grow_points(step, starts, side, spacing=spacing,
+                             scale=scale, max_cells=max_cells, max_rounds=max_rounds,
+                             progress=progress)
+    qs = [mfpt_mod.transitions(g, bins.prob, slice(i * m, (i + 1) * m))[0] for i in range(k)]
+    return SwitchingMesh(g.pts, g.lvl, g.scale, qs, int(starts.shape[0]),
+                         int(sum(h[2] for h in g.history)), g.capped)
+
+
+def _median_spread(steps: Sequence[mfpt_mod.MeshStepFn], starts: np.ndarray,
+                   bins: mfpt_mod.TerrainBins) -> np.ndarray:
+    """Per coordinate, the median over controllers of one stride's spread from its start."""
+    lv = int(np.argmax(bins.start))
+    spreads = []
+    for i, s in enumerate(steps):
+        x = starts[min(i, starts.shape[0] - 1)][None]
+        res = s(x, bins.before[lv][None], bins.after[lv][None], bins.at[lv][None])
+        ok = res.ok[0] & (bins.prob[lv] > 0)
+        spreads.append(mfpt_mod.one_stride_spread(res.x[0][ok], bins.prob[lv][ok]))
+    return np.median(np.stack(spreads), axis=0)
+
+
+@dataclass(frozen=True)
+class Switched:
+    """The blind switching controller as a stride function (``strides(x, ground)``, as
+    :class:`~manifold_control.analysis.mfpt.Strides`): each row strides under
+    ``strides[choice[c]]``, ``c`` the mesh cell nearest its post-impact state in the
+    mesh's scaled coordinates, whatever the cell's incline level."""
+
+    strides: tuple[Any, ...]
+    cells: np.ndarray  #: (N, n) mesh points
+    choice: np.ndarray  #: (N,) controller of each cell
+    scale: np.ndarray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_tree", cKDTree(self.cells / self.scale))
+
+    def pick(self, x: np.ndarray) -> np.ndarray:
+        """The controller chosen for every row of ``x`` (B, n)."""
+        return self.choice[self._tree.query(np.nan_to_num(np.asarray(x) / self.scale), k=1)[1]]
+
+    def __call__(self, x: np.ndarray, ground: Any) -> mfpt_mod.StrideBatch:
+        x = np.asarray(x, dtype=float)
+        pick = self.pick(x)
+        ground = tuple(np.asarray(g, dtype=float) for g in ground)
+        out = None
+        for k in np.unique(pick):
+            rows = np.nonzero(pick == k)[0]
+            res = dataclasses.astuple(self.strides[k](x[rows], tuple(g[rows] for g in ground)))
+            if out is None:
+                out = [np.empty((x.shape[0],) + a.shape[1:], a.dtype) for a in res]
+            for o, a in zip(out, res, strict=True):
+                o[rows] = a
+        return mfpt_mod.StrideBatch(*out)
