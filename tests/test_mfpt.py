@@ -230,6 +230,29 @@ def test_strides_on_threads_equal_one_thread(passive):
         assert np.array_equal(a, b, equal_nan=True)
 
 
+def test_a_switched_walker_strides_and_walks_as_its_chosen_controllers(passive):
+    """analysis.switching.Switched routes rows between controllers: with two copies of
+    one controller and a random choice per cell, every stride (falls among them) and a
+    Monte Carlo estimate are those of the controller itself, bit for bit."""
+    from manifold_control.analysis import switching
+
+    strides, x0 = passive
+    rng = np.random.default_rng(1)
+    x = x0 + 1e-2 * rng.standard_normal((4 * strides.chunk + 30, x0.size))
+    ground = st.slope_ground(rng.uniform(-0.3, 0.1, x.shape[0]))
+    cells = x0 + 2e-2 * rng.standard_normal((40, x0.size))
+    sw = switching.Switched((strides, strides), cells, rng.integers(0, 2, 40), np.ones(4))
+    assert set(sw.pick(x)) == {0, 1}
+    res, ref = sw(x, ground), strides(x, ground)
+    assert res.ok.any() and not res.ok.all()
+    for a, b in zip(dataclasses.astuple(res), dataclasses.astuple(ref), strict=True):
+        assert np.array_equal(a, b, equal_nan=True)
+    model = st.IidSlopes(-0.05, 0.01, seed=3)
+    a, b = (mfpt.estimate(c, x0, model, method="montecarlo", walks=10**6, step_cap=100,
+                          stride_budget=150, batch=8) for c in (sw, strides))
+    assert (a["falls"], a["steps"], a["mfpt"]) == (b["falls"], b["steps"], b["mfpt"])
+
+
 def test_passive_compass_mesh_inside_the_monte_carlo_interval(passive):
     strides, x0 = passive
     model = st.IidSlopes(-0.05, 0.03, seed=2)

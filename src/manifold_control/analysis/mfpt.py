@@ -601,9 +601,10 @@ class Grown:
 
 
 def grow_points(step: MeshStepFn, starts: np.ndarray, bins: TerrainBins, *, spacing: float,
-          scale: np.ndarray | None, max_cells: int, max_rounds: int,
-          progress: bool) -> Grown:
-    """The rounds of :func:`grow_mesh` from every row of ``starts`` (S, n) at every level."""
+                scale: np.ndarray | None, max_cells: int, max_rounds: int,
+                progress: bool, adds: np.ndarray | None = None) -> Grown:
+    """The rounds of :func:`grow_mesh` from every row of ``starts`` (S, n) at every level;
+    ``adds`` (M,): the bin columns whose landings may become points (default all)."""
     from tqdm import tqdm
 
     sim_s = 0.0
@@ -644,9 +645,10 @@ def grow_points(step: MeshStepFn, starts: np.ndarray, bins: TerrainBins, *, spac
             if scale is None:  # one level's spread (levels apart differ by their inclines)
                 one = ok & (lv == int(np.argmax(bins.start)))
                 scale = one_stride_spread(xs[one], bins.prob[lv, pairs_j][one])
-            scaled = xs[ok] / scale
+            grows = ok if adds is None else ok & np.tile(adds, new.size)
+            scaled = xs[grows] / scale
             trees = {k: cKDTree(pts[lvl == k] / scale) for k in np.unique(lvl)}
-            add_s, add_l = _add_far(trees, scaled, nxt[ok], spacing)
+            add_s, add_l = _add_far(trees, scaled, nxt[grows], spacing)
             room = max_cells - pts.shape[0]
             if add_s.shape[0] > room:
                 capped = True
