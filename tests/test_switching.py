@@ -105,3 +105,29 @@ def test_switched_rows_get_their_chosen_controllers_strides():
     assert list(switched.pick(x)) == [0, 1, 0, 1]
     assert list(res.ok) == [True, False, False, False]
     assert res.x[0, 0] == pytest.approx(-0.3) and np.isnan(res.x[1, 0])
+
+
+def test_the_sighted_lookup_takes_the_cells_of_the_level_under_the_stance_foot():
+    # one state, two levels: level 0 (incline -0.1) chooses controller 0, level 1
+    # (incline 0.0) controller 1; blind, the nearest cell of either level decides
+    cells = np.array([[0.0], [0.0], [1.0]])
+    level, choice = np.array([0, 1, 1]), np.array([0, 1, 1])
+    sighted = switching.Switched((None, None), cells, choice, np.ones(1),
+                                 np.array([-0.1, 0.0]), level)
+    x = np.array([[0.1], [0.1], [0.9]])
+    assert list(sighted.pick(x, np.array([-0.1, 0.0, -0.1]))) == [0, 1, 0]
+    blind = switching.Switched((None, None), cells, choice, np.ones(1))
+    assert blind.pick(x)[2] == 1
+
+    def incline_of(k):  # a stride function that returns its own index and the incline
+        def strides(xs, ground):
+            phi = np.arctan(-ground[1][:, :1])
+            n = xs.shape[0]
+            return mfpt.StrideBatch(np.hstack([phi, np.full((n, 1), k)]), np.ones(n, bool),
+                                    np.full(n, base.RUNNING), np.ones(n), np.ones(n))
+        return strides
+
+    sighted = switching.Switched((incline_of(0), incline_of(1)), cells, choice, np.ones(1),
+                                 np.array([-0.1, 0.0]), level)
+    res = sighted(x, st.slope_ground(np.array([-0.1, 0.0, -0.1])))
+    assert np.allclose(res.x[:, 0], [-0.1, 0.0, -0.1]) and list(res.x[:, 1]) == [0, 1, 0]

@@ -187,8 +187,8 @@ class Switched:
         out = np.empty(len(scaled), dtype=self.choice.dtype)
         for k in np.unique(lv):
             rows = lv == k
-            tree, index = self._trees.get(k, self._trees[min(self._trees, key=lambda j:
-                                                              abs(j - k))])
+            # a level without cells borrows the nearest level's
+            tree, index = self._trees[min(self._trees, key=lambda j, k=k: abs(j - k))]
             out[rows] = self.choice[index[tree.query(scaled[rows], k=1)[1]]]
         return out
 
