@@ -663,11 +663,11 @@ def grow_points(step: MeshStepFn, starts: np.ndarray, bins: TerrainBins, *, spac
                 break
     # drop the points never expanded (capped runs): their landings go to the nearest kept
     return Grown(pts[:done], lvl[:done], land_x, land_ok, land_lv, land_dx,
-                  np.asarray(scale), rounds, history, capped, sim_s)
+                 np.asarray(scale), rounds, history, capped, sim_s)
 
 
 def transitions(g: Grown, prob: np.ndarray, cols: slice = slice(None)
-                 ) -> tuple[sp.csr_matrix, np.ndarray]:
+                ) -> tuple[sp.csr_matrix, np.ndarray]:
     """The chain of a grown mesh over the bin columns ``cols`` (bin probabilities ``prob``
     (L, M) per level): each landing goes to the nearest mesh point of its level. Returns
     the transient block Q (N, N) and the mean advance per stride from each cell."""
@@ -704,7 +704,7 @@ def grow_mesh(step: MeshStepFn, x0: np.ndarray, bins: TerrainBins, *, spacing: f
     """
     t0 = time.perf_counter()
     g = grow_points(step, np.asarray(x0, float)[None], bins, spacing=spacing, scale=scale,
-              max_cells=max_cells, max_rounds=max_rounds, progress=progress)
+                    max_cells=max_cells, max_rounds=max_rounds, progress=progress)
     q, step_len = transitions(g, bins.prob)
     n_lv, m = bins.prob.shape
     fall = 1.0 - np.asarray(q.sum(axis=1)).ravel()

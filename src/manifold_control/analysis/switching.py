@@ -99,9 +99,9 @@ def grow(steps: Sequence[mfpt_mod.MeshStepFn], starts: np.ndarray, bins: mfpt_mo
     """One mesh of the states that controllers ``steps`` reach from ``starts`` (S, n),
     each start at every level: every new point strides under every controller on every
     bin of its level, and the far landings of all of them become points
-    (:func:`manifold_control.analysis.mfpt.grow_mesh`'s rule). The default ``scale`` is the
-    median over the (growing) controllers of each one's one-stride spread from its own start (row
-    ``k`` of ``starts`` for controller ``k``, where there is one per controller; else the
+    (:func:`manifold_control.analysis.mfpt.grow_mesh`'s rule). The default ``scale`` is
+    the median over the (growing) controllers of each one's one-stride spread from its own
+    start (row ``k`` of ``starts`` for controller ``k``, where there is one per controller; else the
     first) on the most likely start level: the spread of all of them together would
     measure how far apart their cycles lie, not one stride's noise.
 
@@ -118,8 +118,9 @@ def grow(steps: Sequence[mfpt_mod.MeshStepFn], starts: np.ndarray, bins: mfpt_mo
                                         ("before", "after", "at", "beyond")},
                                prob=np.tile(bins.prob, (1, k)) / k)
 
+    cut = [slice(i * m, (i + 1) * m) for i in range(k)]  # controller i's bin columns
+
     def step(x, before, after, at):
-        cut = [slice(i * m, (i + 1) * m) for i in range(k)]
         parts = [dataclasses.astuple(s(x, before[:, c], after[:, c], at[:, c]))
                  for s, c in zip(steps, cut, strict=True)]
         return mfpt_mod.StrideBatch(*(np.concatenate(a, axis=1)
@@ -129,7 +130,7 @@ def grow(steps: Sequence[mfpt_mod.MeshStepFn], starts: np.ndarray, bins: mfpt_mo
     g = mfpt_mod.grow_points(step, starts, side, spacing=spacing,
                              scale=scale, max_cells=max_cells, max_rounds=max_rounds,
                              progress=progress, adds=adds)
-    qs = [mfpt_mod.transitions(g, bins.prob, slice(i * m, (i + 1) * m))[0] for i in range(k)]
+    qs = [mfpt_mod.transitions(g, bins.prob, c)[0] for c in cut]
     return SwitchingMesh(g.pts, g.lvl, g.scale, qs, int(starts.shape[0]),
                          int(sum(h[2] for h in g.history)), g.capped)
 
