@@ -296,6 +296,21 @@ def test_action_prepared_is_action(n_rings):
     grad = jax.grad(lambda g: mf.action_prepared(mf.prepare(p._replace(gains=g)), x)[0])(
         p.gains)
     assert rel_err(grad, mf.action_gain_jacobian(p, x)[0]) < 1e-12
+    # tangents in the gains and the state together (the pathwise gradient's), and in the
+    # centers (the general rule), as action's
+    rng = np.random.default_rng(5)
+    g_dot, x_dot = rng.normal(size=p.gains.shape), rng.normal(size=x.shape)
+    c_dot = rng.normal(size=p.centers.shape)
+    for f, dots in (
+        (lambda g, c, y: mf.action_prepared(mf.prepare(p._replace(gains=g)), y),
+         (g_dot, 0.0 * c_dot, x_dot)),
+        (lambda g, c, y: mf.action_prepared(mf.prepare(p._replace(gains=g, centers=c)), y),
+         (g_dot, c_dot, x_dot))):
+        tangent = jax.jit(lambda *d, f=f: jax.jvp(f, (p.gains, p.centers, x), d)[1])(*dots)
+        expected = jax.jit(lambda *d: jax.jvp(
+            lambda g, c, y: mf.action(p._replace(gains=g, centers=c), y),
+            (p.gains, p.centers, x), d)[1])(*dots)
+        assert rel_err(tangent, expected) < 1e-12
     # the simulator's hook: a rollout of action evaluates action_prepared
     policy, params = simulate.prepared_policy(mf.action, p)
     assert policy is mf.action_prepared and rel_err(params.offsets, prep.offsets) == 0.0

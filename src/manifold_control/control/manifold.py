@@ -430,16 +430,36 @@ def _instantiate(tangent: Any, primal: Any) -> Any:
         is_leaf=lambda t: isinstance(t, SymbolicZero))
 
 
+def _gains_only(prepared_dot: Prepared) -> bool:
+    """Whether a tangent of :class:`Prepared` moves the gains' terms alone (``bias``,
+    ``slopes``; the pathwise gradient's case): the weights' terms and every parameter
+    but the gains have symbolic-zero tangents, and the gains' tangent, if any, reached
+    ``bias`` or ``slopes`` (as it does through :func:`prepare`)."""
+    p = prepared_dot.params
+    fixed = (prepared_dot.ref, prepared_dot.weight_slopes, prepared_dot.offsets,
+             p.centers, p.scale, p.sigma, p.log_prior)
+    moved = not (_is_zero(prepared_dot.bias) and _is_zero(prepared_dot.slopes))
+    return _is_zero(fixed) and (moved or _is_zero(p.gains))
+
+
 def _action_prepared_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
-    """Tangents in ``x`` alone (a simulation's impact location, any state Jacobian) from
-    the prepared terms (:func:`_state_tangent`); any tangent in the parameters through
-    :func:`_action_by_centers`, as :func:`action`'s."""
+    """Tangents from the prepared terms where the weights do not move: in ``x`` (a
+    simulation's impact location, any state Jacobian; :func:`_state_tangent`) and in the
+    gains (eq. 3 is linear in ``bias`` and ``slopes``: the tangent is the mixture of
+    their tangents with the same weights, :func:`prepared_mixture_of`); any other tangent
+    in the parameters through :func:`_action_by_centers`, as :func:`action`'s."""
     (prepared, x), (prepared_dot, x_dot) = primals, tangents
     u, terms = _prepared_mixture(prepared, x)
-    if _is_zero(prepared_dot):
-        if isinstance(x_dot, SymbolicZero):
-            return u, jnp.zeros_like(u)
-        return u, _state_tangent(prepared, x_dot, u, terms)
+    if _gains_only(prepared_dot):
+        tangent = jnp.zeros_like(u)
+        if not (_is_zero(prepared_dot.bias) and _is_zero(prepared_dot.slopes)):
+            y, w = terms[:2]
+            moved = prepared._replace(bias=_instantiate(prepared_dot.bias, prepared.bias),
+                                      slopes=_instantiate(prepared_dot.slopes, prepared.slopes))
+            tangent = prepared_mixture_of(moved, y, w)[0]
+        if not isinstance(x_dot, SymbolicZero):
+            tangent = tangent + _state_tangent(prepared, x_dot, u, terms)
+        return u, tangent
     _, tangent = jax.jvp(_action_by_centers, (prepared.params, x),
                          (_instantiate(prepared_dot, prepared).params, _instantiate(x_dot, x)))
     return u, tangent
