@@ -430,6 +430,11 @@ def _instantiate(tangent: Any, primal: Any) -> Any:
         is_leaf=lambda t: isinstance(t, SymbolicZero))
 
 
+def _moves_gain_terms(prepared_dot: Prepared) -> bool:
+    """Whether a tangent of :class:`Prepared` moves ``bias`` or ``slopes``."""
+    return not _is_zero((prepared_dot.bias, prepared_dot.slopes))
+
+
 def _gains_only(prepared_dot: Prepared) -> bool:
     """Whether a tangent of :class:`Prepared` moves the gains' terms alone (``bias``,
     ``slopes``; the pathwise gradient's case): the weights' terms and every parameter
@@ -438,8 +443,7 @@ def _gains_only(prepared_dot: Prepared) -> bool:
     p = prepared_dot.params
     fixed = (prepared_dot.ref, prepared_dot.weight_slopes, prepared_dot.offsets,
              p.centers, p.scale, p.sigma, p.log_prior)
-    moved = not (_is_zero(prepared_dot.bias) and _is_zero(prepared_dot.slopes))
-    return _is_zero(fixed) and (moved or _is_zero(p.gains))
+    return _is_zero(fixed) and (_moves_gain_terms(prepared_dot) or _is_zero(p.gains))
 
 
 def _action_prepared_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]:
@@ -452,7 +456,7 @@ def _action_prepared_jvp(primals: tuple, tangents: tuple) -> tuple[Array, Array]
     u, terms = _prepared_mixture(prepared, x)
     if _gains_only(prepared_dot):
         tangent = jnp.zeros_like(u)
-        if not (_is_zero(prepared_dot.bias) and _is_zero(prepared_dot.slopes)):
+        if _moves_gain_terms(prepared_dot):
             y, w = terms[:2]
             moved = prepared._replace(bias=_instantiate(prepared_dot.bias, prepared.bias),
                                       slopes=_instantiate(prepared_dot.slopes, prepared.slopes))
