@@ -10,7 +10,9 @@ Load a controller file or a built-in by name with
 ``manifold_control.experiments.walking.load_named_controller``.
 
 :func:`evaluate` scores any policy (these, or a trained network's ``predict``) on given
-terrains by the environment's own episodes, so both families are scored by one code.
+terrains by the environment's own episodes, so both families are scored by one code;
+:func:`walk_mfpt` does the same for the mean first passage time on long pieces of a
+stationary terrain.
 """
 
 from __future__ import annotations
@@ -23,7 +25,12 @@ import jax
 import numpy as np
 
 from manifold_control import simulate
+from manifold_control import stochastic_terrain as st
 from manifold_control import terrain as terrain_mod
+from manifold_control.analysis import markov
+
+#: the episode outcomes that end a walk without a failure (censored walks)
+NOT_FAILED = ("success", "time_limit", "running")
 
 
 class FeedbackPolicy:
@@ -79,6 +86,38 @@ def evaluate(env, act: Callable[[np.ndarray], Any], terrains: Sequence[terrain_m
     outcomes = Counter(r["outcome"] for r in rows)
     return {"success_rate": outcomes["success"] / max(len(rows), 1),
             "outcomes": dict(outcomes), "n": len(rows), "episodes": rows}
+
+
+def walk_mfpt(env, act: Callable[[np.ndarray], Any], walk: st.InclineWalk, *, terrains: int,
+              tiles: int, first_seed: int, state: Any = None,
+              confidence: float = 0.95) -> dict:
+    """Mean first passage time (heel strikes per failure) of a policy on ``terrains``
+    long pieces of the stationary terrain ``walk`` (``tiles`` tiles each, the seeds
+    ``first_seed``, ``first_seed + 1``, ...), each walked once by :func:`evaluate` in
+    ``env`` from ``state``.
+
+    The estimator is the Monte Carlo one of :mod:`manifold_control.analysis.mfpt`
+    (failures over strides, a Poisson rate): an episode that reaches its piece's end or
+    the time limit counts its strides without a failure. So any policy of the
+    environments, a trained network's as well as the package's controllers through
+    :class:`FeedbackPolicy`, is measured by the same episodes.
+
+    Returns:
+        ``mfpt`` (``inf`` without a failure), ``ci_low``, ``ci_high`` (the
+        ``confidence`` interval), ``falls``, ``strides``, ``outcomes`` (counts),
+        ``mean_distance`` (m) and the arguments that name the terrains.
+    """
+    grounds = [walk.tiles(tiles, seed=first_seed + i) for i in range(terrains)]
+    scored = evaluate(env, act, grounds, state=state)
+    episodes = scored["episodes"]
+    falls = sum(r["outcome"] not in NOT_FAILED for r in episodes)
+    strides = int(sum(r["steps"] for r in episodes))
+    est, lo, hi = markov.mfpt_interval(falls, strides, confidence)
+    return {"mfpt": est, "ci_low": lo, "ci_high": hi, "falls": falls, "strides": strides,
+            "outcomes": scored["outcomes"],
+            "mean_distance": float(np.mean([r["distance"] for r in episodes])),
+            "terrains": terrains, "tiles": tiles, "first_seed": first_seed,
+            "walk": walk.to_json()}
 
 
 def _row(info: dict, total: float) -> dict:

@@ -177,6 +177,12 @@ class RoughTrials:
         levels = [0.0, *itertools.chain(*self.waypoints().values())]
         return min(levels), max(levels)
 
+    def walk(self, seed: int) -> st.InclineWalk:
+        """These terrains' kind made stationary: a random walk of the incline over
+        :meth:`range` in the trials' steps and tile lengths (the MFPT's ``walk``)."""
+        return st.InclineWalk(*self.range(), self.step, (self.min_length, self.max_length),
+                              seed=seed)
+
     def info(self) -> dict:
         return {"n": self.terrains, "first_seed": self.first_seed, "step": self.step,
                 **{k: getattr(self, k) for k in self.INFO}}
@@ -469,10 +475,9 @@ class Experiment(rundir.RunDir):
         N(``start_incline``, ``mfpt_std``^2), and ``walk``, the trials' kind of terrain made
         stationary (a random walk of the incline over :meth:`trial_range` in the trials'
         steps and tile lengths)."""
-        cfg, t = self.config, self.config.trials
+        cfg = self.config
         return {"iid": st.IidSlopes(cfg.start_incline, cfg.mfpt_std, seed=cfg.mfpt.seed),
-                "walk": st.InclineWalk(*self.trial_range(), t.step, (t.min_length, t.max_length),
-                                       seed=cfg.mfpt.seed)}
+                "walk": cfg.trials.walk(cfg.mfpt.seed)}
 
     def mfpt_sigma_mean(self) -> float | None:
         """Mean incline of the MFPT-against-sigma figure's i.i.d. slopes (None: no figure)."""
