@@ -13,7 +13,7 @@ for learning, and the wall time.
   run's profile holds only its last part).
 * Its success is scored twice: by the experiment's own trials (``summary.json``) and,
   with ``--env-score``, by the environment's episodes that score the baseline
-  (``envs.policies.evaluate``, the composite held for each 10 ms control period, from
+  (``envs.policies.evaluate``, the composite held for each 10 ms control period or ``--manifold-period``, from
   the composite's start state): one scoring code for both families.
 * The baseline is scored with its mean action (``summary.json``'s ``trials``) and with
   actions sampled as in training (``trials_stochastic``; for runs made before that
@@ -26,7 +26,8 @@ for learning, and the wall time.
 long pieces of the experiment's stationary ``walk`` terrain (the MFPT phase's kind:
 the trials' range, steps and tile lengths), every policy in the environment's episodes
 (``envs.policies.walk_mfpt``; the composite held for each 10 ms control period, as with
-``--env-score``), on the same pieces for every policy.
+``--env-score``, or for ``--manifold-period`` seconds), on the same pieces for every
+policy.
 
 ``--milestones`` adds a row for each policy a baseline run scored along the way
 (``--score-at``). ``--budget RATIO`` prints instead the ``--budget-seconds`` that gives the baseline
@@ -60,12 +61,13 @@ def manifold_experience(run: str) -> float:
     return float(sum(phases[p]["simulated_s"] for p in LEARNING_PHASES))
 
 
-def env_score(run: str, model: str) -> dict[str, float]:
-    """The run's composite scored by the environment's episodes on the trial terrains."""
+def env_score(run: str, model: str, period: float) -> dict[str, float]:
+    """The run's composite scored by the environment's episodes on the trial terrains,
+    held for ``period`` seconds."""
     from manifold_control.experiments import baseline
 
     act, x0 = composite_policy(run, model)
-    scored = baseline.score_on_trials(model, act, state=x0)
+    scored = baseline.score_on_trials(model, act, state=x0, control_period=period)
     return {kind: t["success_rate"] for kind, t in scored.items()}
 
 
@@ -76,12 +78,13 @@ def walk_model(model: str, seed: int):
     return registry.experiment(model).EXPERIMENT.config_class().trials.walk(seed)
 
 
-def walk_score(model: str, act, state, args) -> dict:
-    """``act``'s MFPT on ``args.walk`` pieces of the experiment's ``walk`` terrain."""
+def walk_score(model: str, act, state, args, period: float = 0.01) -> dict:
+    """``act``'s MFPT on ``args.walk`` pieces of the experiment's ``walk`` terrain, each
+    action held for ``period`` seconds."""
     from manifold_control.envs import WalkerEnv
     from manifold_control.envs.policies import walk_mfpt
 
-    env = WalkerEnv(model, time_limit=args.walk_time_limit)
+    env = WalkerEnv(model, control_period=period, time_limit=args.walk_time_limit)
     return walk_mfpt(env, act, walk_model(model, args.walk_seed), terrains=args.walk,
                      tiles=args.walk_tiles, first_seed=args.walk_seed, state=state)
 
@@ -127,9 +130,10 @@ def manifold_row(run: str, score_in_env: bool, args) -> dict:
            "success": success, "experience_s": manifold_experience(run),
            "wall_s": summary["wall_s"]["total"], "run": run}
     if score_in_env:
-        row["env_success"] = env_score(run, model)
+        row["env_success"] = env_score(run, model, args.manifold_period)
     if args.walk:
-        row["walk"] = walk_score(model, *composite_policy(run, model), args)
+        row["walk"] = walk_score(model, *composite_policy(run, model), args,
+                                 args.manifold_period)
     return row
 
 
@@ -250,6 +254,9 @@ def main() -> None:
                     help="also score each composite by the environment's episodes")
     ap.add_argument("--budget", type=float, metavar="RATIO",
                     help="print the baseline's --budget-seconds for RATIO x the experience")
+    ap.add_argument("--manifold-period", type=float, default=0.01, metavar="S",
+                    help="how long the environments hold the composite's action (s; "
+                         "default 0.01, the baseline's; 0.002: one RK4 step)")
     ap.add_argument("--walk", type=int, default=0, metavar="N",
                     help="MFPT of each policy on N pieces of the experiment's walk terrain")
     ap.add_argument("--walk-tiles", type=int, default=300, help="tiles of each piece")
