@@ -13,7 +13,8 @@ for learning, and the wall time.
   run's profile holds only its last part).
 * Its success is scored twice: by the experiment's own trials (``summary.json``) and,
   with ``--env-score``, by the environment's episodes that score the baseline
-  (``envs.policies.evaluate``, the composite held for each 10 ms control period or ``--manifold-period``, from
+  (``envs.policies.evaluate``, the composite held for each 10 ms control period or
+  ``--manifold-period``, from
   the composite's start state): one scoring code for both families.
 * The baseline is scored with its mean action (``summary.json``'s ``trials``) and with
   actions sampled as in training (``trials_stochastic``; for runs made before that
