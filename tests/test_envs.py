@@ -209,8 +209,9 @@ def test_batched_scoring_equals_one_episode_at_a_time():
 def test_walk_mfpt_counts_strides_per_failure_on_the_walk_pieces():
     """``walk_mfpt`` walks the stationary terrain's seeded pieces by ``evaluate`` and
     estimates strides per failure, a walk that reaches its piece's end counting its
-    strides without one. RABBIT's HZD controller (held for one RK4 step, as above) falls
-    on two of four pieces of a walk over +-0.15 rad and on none over +-0.1 (``inf``)."""
+    strides without one; each piece starts at the run-up's incline. RABBIT's HZD
+    controller (held for one RK4 step, as above) falls on three of four pieces of a walk
+    over +-0.2 rad in steps of 0.1, and on none over +-0.1 in steps of 0.05 (``inf``)."""
     from manifold_control import stochastic_terrain as st
     from manifold_control.analysis import markov
     from manifold_control.envs.policies import FeedbackPolicy, evaluate, walk_mfpt
@@ -219,21 +220,21 @@ def test_walk_mfpt_counts_strides_per_failure_on_the_walk_pieces():
     walker, policy, params, x0 = walking.load_named_controller("hzd", "rabbit")
     act = FeedbackPolicy(policy, params, walker.n_state)
     env = WalkerEnv("rabbit", control_period=2e-3, dt=2e-3)
-    walk = st.InclineWalk(lo=-0.15, hi=0.15, step=0.05, length_range=(0.4, 1.2))
+    walk = st.InclineWalk(lo=-0.2, hi=0.2, step=0.1, length_range=(0.4, 1.2))
     res = walk_mfpt(env, act, walk, terrains=4, tiles=6, first_seed=70, state=x0)
-    pieces = [walk.tiles(6, seed=70 + i) for i in range(4)]
-    for piece in pieces:  # the walk's realizations: levels within range, +-one step apart
+    pieces = [walk.tiles(6, seed=70 + i, start_level=2) for i in range(4)]
+    for piece in pieces:  # the walk's realizations from level 0: +-one step apart
         levels = np.array([tile.incline for tile in piece.tiles])
-        assert len(levels) == 6 and np.all(np.abs(levels) <= 0.15 + 1e-12)
-        np.testing.assert_allclose(np.abs(np.diff(levels)), 0.05, atol=1e-12)
+        assert len(levels) == 6 and levels[0] == 0.0 and np.all(np.abs(levels) <= 0.2 + 1e-12)
+        np.testing.assert_allclose(np.abs(np.diff(levels)), 0.1, atol=1e-12)
     episodes = evaluate(env, act, pieces, state=x0)["episodes"]
     falls = sum(r["outcome"] == "fall" for r in episodes)
     strides = sum(r["steps"] for r in episodes)
-    assert res["outcomes"] == {"success": 2, "fall": 2} and res["falls"] == falls == 2
+    assert res["outcomes"] == {"success": 1, "fall": 3} and res["falls"] == falls == 3
     assert res["strides"] == strides
     est, lo, hi = markov.mfpt_interval(falls, strides)
     assert (res["mfpt"], res["ci_low"], res["ci_high"]) == (est, lo, hi)
-    assert lo < res["mfpt"] == strides / 2 < hi
+    assert lo < res["mfpt"] == strides / 3 < hi
     gentle = st.InclineWalk(lo=-0.1, hi=0.1, step=0.05, length_range=(0.4, 1.2))
     none = walk_mfpt(env, act, gentle, terrains=4, tiles=6, first_seed=70, state=x0)
     assert none["falls"] == 0 and none["mfpt"] == float("inf") and none["ci_high"] == float("inf")

@@ -246,10 +246,12 @@ class InclineWalk:
         return rng.uniform(*self.length_range, size=n_tiles), idx
 
     def tiles(self, n_tiles: int, *, runup: float = terrain_mod.DEFAULT_RUNUP,
-              seed: int | None = None) -> terrain_mod.TileTerrain:
-        """A realized piece as an ordinary tile terrain (for ``walk`` and the figures)."""
+              seed: int | None = None, start_level: int | None = None
+              ) -> terrain_mod.TileTerrain:
+        """A realized piece as an ordinary tile terrain (for ``walk`` and the figures);
+        its first level drawn from :meth:`stationary` unless ``start_level`` is given."""
         seed = self.seed if seed is None else seed
-        lengths, idx = self.realize(np.random.default_rng(seed), n_tiles)
+        lengths, idx = self.realize(np.random.default_rng(seed), n_tiles, start_level)
         t = tuple(terrain_mod.Tile(float(length), float(self.levels[k]))
                   for length, k in zip(lengths, idx, strict=True))
         out = terrain_mod.TileTerrain(t, runup, {"generator": "stochastic", **self.to_json(),

@@ -92,9 +92,15 @@ def walk_mfpt(env, act: Callable[[np.ndarray], Any], walk: st.InclineWalk, *, te
               tiles: int, first_seed: int, state: Any = None,
               confidence: float = 0.95) -> dict:
     """Mean first passage time (heel strikes per failure) of a policy on ``terrains``
-    long pieces of the stationary terrain ``walk`` (``tiles`` tiles each, the seeds
-    ``first_seed``, ``first_seed + 1``, ...), each walked once by :func:`evaluate` in
-    ``env`` from ``state``.
+    long pieces of the terrain ``walk`` (``tiles`` tiles each, the seeds ``first_seed``,
+    ``first_seed + 1``, ...), each walked once by :func:`evaluate` in ``env`` from
+    ``state``.
+
+    Each piece starts at the level nearest the run-up's incline (0) and walks from there
+    by ``walk``'s steps: the walker meets no incline change larger than the terrain's
+    own, as a walker entering the terrain from level ground. (A first level drawn from
+    the stationary distribution would put a jump of up to the whole range after the
+    flat run-up, and a controller that follows gradual changes fails there at once.)
 
     The estimator is the Monte Carlo one of :mod:`manifold_control.analysis.mfpt`
     (failures over strides, a Poisson rate): an episode that reaches its piece's end or
@@ -107,7 +113,9 @@ def walk_mfpt(env, act: Callable[[np.ndarray], Any], walk: st.InclineWalk, *, te
         ``confidence`` interval), ``falls``, ``strides``, ``outcomes`` (counts),
         ``mean_distance`` (m) and the arguments that name the terrains.
     """
-    grounds = [walk.tiles(tiles, seed=first_seed + i) for i in range(terrains)]
+    level = int(np.argmin(np.abs(walk.levels)))
+    grounds = [walk.tiles(tiles, seed=first_seed + i, start_level=level)
+               for i in range(terrains)]
     scored = evaluate(env, act, grounds, state=state)
     episodes = scored["episodes"]
     falls = sum(r["outcome"] not in NOT_FAILED for r in episodes)
