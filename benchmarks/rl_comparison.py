@@ -14,8 +14,8 @@ for learning, and the wall time.
 * Its success is scored twice: by the experiment's own trials (``summary.json``) and,
   with ``--env-score``, by the environment's episodes that score the baseline
   (``envs.policies.evaluate``, the composite held for each 10 ms control period or
-  ``--manifold-period``, from
-  the composite's start state): one scoring code for both families.
+  for ``--manifold-period`` seconds, from the composite's start state): one scoring code
+  for both families.
 * The baseline is scored with its mean action (``summary.json``'s ``trials``) and with
   actions sampled as in training (``trials_stochastic``; for runs made before that
   figure existed, the saved ``policy.npz`` is scored again).
@@ -31,8 +31,8 @@ the trials' range, steps and tile lengths), every policy in the environment's ep
 policy.
 
 ``--milestones`` adds a row for each policy a baseline run scored along the way
-(``--score-at``). ``--budget RATIO`` prints instead the ``--budget-seconds`` that gives the baseline
-RATIO times the largest experience of the manifold runs.
+(``--score-at``). ``--budget RATIO`` prints instead the ``--budget-seconds`` that gives
+the baseline RATIO times the largest experience of the manifold runs.
 """
 
 from __future__ import annotations
@@ -68,8 +68,7 @@ def env_score(run: str, model: str, period: float) -> dict[str, float]:
     from manifold_control.experiments import baseline
 
     act, x0 = composite_policy(run, model)
-    scored = baseline.score_on_trials(model, act, state=x0, control_period=period)
-    return {kind: t["success_rate"] for kind, t in scored.items()}
+    return _rates(baseline.score_on_trials(model, act, state=x0, control_period=period))
 
 
 def walk_model(model: str, seed: int):
