@@ -9,7 +9,7 @@ import pytest
 from manifold_control import simulate
 from manifold_control import terrain as terrain_mod
 from manifold_control.errors import InputError
-from manifold_control.experiments import compass, engine, rabbit, registry, threelink
+from manifold_control.experiments import compass, engine, rabbit, registry, threelink, walking
 
 
 def _tiles(terrain: terrain_mod.TileTerrain) -> list[tuple[float, float]]:
@@ -101,7 +101,7 @@ def test_greedy_choice_grows_while_the_validation_count_rises():
                ("b", "a", "c"): 7}
     widths = {("b",): 0.1, ("c",): 0.2}  # b and c tie on count: c's wider margins win
 
-    def score(combos):
+    def score(combos, parent):
         return [(crossed.get(c, 0), widths.get(c, 0.0)) for c in combos]
 
     assert engine.choose_greedy(["a", "b", "c"], score, 1, 10) == ["c"]
@@ -129,7 +129,7 @@ def test_pruning_drops_rings_while_the_validation_count_rises():
                ("a", "b", "d"): 8, ("a", "b", "c"): 9, ("c", "d"): 10, ("a", "d"): 7,
                ("a", "c"): 10}
 
-    def score(combos):
+    def score(combos, parent):
         # ties on the count: the set holding "d" wins (a stand-in for the wider margins)
         return [(crossed.get(c, 0), "d" in c) for c in combos]
 
@@ -141,6 +141,28 @@ def test_pruning_drops_rings_while_the_validation_count_rises():
     crossed[("a", "b", "c", "d")] = 12
     assert engine.choose_pruned(["a", "b", "c", "d"], score, 20) == ["a", "b", "c", "d"]
     assert engine.choose_pruned([], score, 5) == []
+
+
+def test_a_bounded_score_makes_the_same_choices_as_the_full_one():
+    # a score may leave out (None) the sets it shows cross no more than their parent
+    rng = np.random.default_rng(3)
+    names = list("abcdef")
+    for _ in range(40):
+        crossed = {}
+
+        def full(combos, parent, crossed=crossed):
+            for c in combos:
+                crossed.setdefault(frozenset(c), int(rng.integers(0, 12)))
+            return [(crossed[frozenset(c)], len(c), "".join(c)) for c in combos]
+
+        def bounded(combos, parent, crossed=crossed):
+            floor = -1 if parent is None else crossed[frozenset(parent)]
+            return [None if s[0] <= floor else s for s in full(combos, parent)]
+
+        assert engine.choose_pruned(names, bounded, 11) == engine.choose_pruned(
+            names, full, 11)
+        assert engine.choose_greedy(names, bounded, 4, 11) == engine.choose_greedy(
+            names, full, 4, 11)
 
 
 def test_the_compass_composite_is_pruned_by_default_and_every_ring_in_the_papers():
@@ -166,3 +188,24 @@ def test_compass_shaping_halves_and_redraws_except_in_the_papers_protocol():
     for name in ("step_halvings", "step_redraws"):
         with pytest.raises(InputError, match=name):
             compass.CompassConfig(**{name: -1})
+
+
+def test_walks_stop_once_more_terrains_failed_than_allowed(compass):
+    # the passive gait crosses its own slope (-0.0525) and fails uphill
+    fixed_point = np.array([-0.21877, 0.32377, 1.09287, 0.37613])
+    slopes = [-0.0525, 0.05, -0.0525, 0.08, -0.0525, -0.0525, 0.05]
+    grounds = [terrain_mod.TileTerrain(tuple(terrain_mod.Tile(1.0, s) for _ in range(3)),
+                                       runup=0.0) for s in slopes]
+    args = (compass, simulate.ZeroPolicy(1), None, fixed_point, grounds)
+    at_once = walking.walk_outcomes(*args)
+    assert [o == "success" for o in at_once] == [s < 0 for s in slopes]
+    full = walking.walk_until_failures(*args, chunk=3)
+    assert full["complete"] and full["walked"] == 7 and full["failed"] == [1, 3, 6]
+    assert full["outcomes"] == walking.outcome_counts(at_once)
+    assert full["success_rate"] == walking.walk_many(*args)["success_rate"] == 4 / 7
+    # terrain 3 walked first: with terrain 1 that is two failures in the first chunk
+    cut = walking.walk_until_failures(*args, chunk=3, most_failures=1, first=(3,))
+    assert not cut["complete"] and cut["walked"] == 3 and cut["failed"] == [1, 3]
+    assert "success_rate" not in cut
+    # a bound never reached walks every terrain
+    assert walking.walk_until_failures(*args, chunk=3, most_failures=3)["walked"] == 7

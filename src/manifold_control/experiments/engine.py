@@ -363,9 +363,12 @@ class Experiment(rundir.RunDir):
         every kind (seeds from ``validation_first_seed``; none is a trial terrain), and
         the sets are searched by :func:`choose_greedy` (``size`` rings at most, from the
         rings that walk on their own incline) or, with ``size`` None, by
-        :func:`choose_pruned` (from every ring). Returns the chosen names and every
-        tested set's walks, by label (``a+b`` for a grown set, ``all-a-b`` for a pruned
-        one), each cached in ``measurements/validation/LABEL.json``."""
+        :func:`choose_pruned` (from every ring). A set that would replace another is
+        walked until it cannot cross more (:func:`walking.walk_until_failures`, the other's
+        failures first): the choice is that of every set walked in full, at a fraction of
+        the walks. Returns the chosen names and every tested set's walks, by label (``a+b``
+        for a grown set, ``all-a-b`` for a pruned one; ``crossed`` None where stopped),
+        each cached in ``measurements/validation/LABEL.json``."""
         t = self.config.trials
         grounds = self.validation_grounds()
         names = [name for name, _ in rings]
@@ -377,21 +380,33 @@ class Experiment(rundir.RunDir):
                 return "+".join(combo)
             return "-".join(["all", *(n for n in names if n not in combo)])
 
-        def walk(combo: tuple[str, ...]) -> dict:
-            return self.walk_composite([(n, by_name[n]) for n in combo], grounds,
-                                       t.validation_first_seed) | {"rings": list(combo)}
+        def walk(combo: tuple[str, ...], parent: dict | None) -> dict:
+            # a set matters only if it crosses more than its parent: its walks stop once
+            # it cannot, the parent's failures walked first (the likeliest to fail again)
+            rings = [(n, by_name[n]) for n in combo]
+            if parent is None:
+                return self.walk_composite(rings, grounds, t.validation_first_seed
+                                           ) | {"rings": list(combo)}
+            return self.walk_composite(
+                rings, grounds, t.validation_first_seed,
+                most_failures=len(grounds) - parent["crossed"] - 1,
+                first=tuple(parent.get("failed", ()))) | {"rings": list(combo)}
 
-        def score(combos: list[tuple[str, ...]]) -> list[tuple]:
+        def score(combos: list[tuple[str, ...]], parent: tuple[str, ...] | None
+                  ) -> list[tuple | None]:
+            base = None if parent is None else tested[label(parent)]
             with self.bar(len(combos), f"composite: {len(combos[0])}-ring candidates") as bar:
                 done = self.map(lambda c: self.cached_json(
                     os.path.join("measurements", "validation", f"{label(c)}.json"),
-                    lambda: walk(c)), combos, bar)
+                    lambda: walk(c, base)), combos, bar)
             for combo, res in zip(combos, done, strict=True):
                 tested[label(combo)] = res
-            return [(res["crossed"],
+            return [None if res["crossed"] is None else
+                    (res["crossed"],
                      round(_union((margins[n]["lower"], margins[n]["upper"]) for n in combo
                                   if margins[n]["lower"] is not None), 12),
-                     sum(by_name[n].iteration for n in combo)) for res in done]
+                     sum(by_name[n].iteration for n in combo))
+                    for combo, res in zip(combos, done, strict=True)]
 
         tested: dict[str, dict] = {}
         if size is None:
@@ -597,18 +612,28 @@ class Experiment(rundir.RunDir):
                              **self.margin_options(job.incline))})
 
     def walk_composite(self, rings: list[Named], grounds: list[terrain_mod.TileTerrain],
-                       first_seed: int, beta: float = 1.0) -> dict:
+                       first_seed: int, beta: float = 1.0, *,
+                       most_failures: int | None = None, first: tuple[int, ...] = ()
+                       ) -> dict:
         """The composite of ``rings`` (their files; ring temperature ``beta``) walking blind
         over ``grounds`` from the start state of its ring trained nearest incline 0:
         :func:`walking.walk_many`'s statistics, ``crossed`` (the successes) and the
-        terrains' ``first_seed``."""
+        terrains' ``first_seed``. With ``most_failures``, the walks of
+        :func:`walking.walk_until_failures` (``first`` walked first), stopped once more than
+        that many failed: then ``crossed`` is None (it is at most ``n - most_failures - 1``)
+        and ``complete`` False."""
         comp = files.compose([files.load_controller(self.path("rings", f"{n}.npz"))
                               for n, _ in rings])
         start = min((r for _, r in rings), key=lambda r: abs(r.incline)).start_state
-        stats = walking.walk_many(self.walker, *files.policy_of(comp, beta), start, grounds,
-                                  dt=self.config.dt)
-        return {**stats, "crossed": stats["outcomes"].get("success", 0),
-                "first_seed": first_seed}
+        policy = files.policy_of(comp, beta)
+        if most_failures is None:
+            stats = walking.walk_many(self.walker, *policy, start, grounds, dt=self.config.dt)
+        else:
+            stats = walking.walk_until_failures(self.walker, *policy, start, grounds,
+                                                dt=self.config.dt, most_failures=most_failures,
+                                                first=first)
+        crossed = stats["outcomes"].get("success", 0) if stats.get("complete", True) else None
+        return {**stats, "crossed": crossed, "first_seed": first_seed}
 
     def best_partner(self, anchor: Named, candidates: list[Named],
                      grounds: list[terrain_mod.TileTerrain], first_seed: int
@@ -868,13 +893,22 @@ def _union(intervals: Any, lo: float = -np.inf, hi: float = np.inf) -> float:
 def _climb(start: tuple[str, ...], moves: Any, score: Any, perfect: float) -> list[str]:
     """Hill climbing over name sets: from ``start`` (its score unknown when empty), take
     the best-scoring set of ``moves(current)`` while it raises the score's first entry,
-    until no move is left or a first entry of ``perfect``."""
-    chosen, best = start, (score([start])[0] if start else None)
+    until no move is left or a first entry of ``perfect``.
+
+    ``score(sets, parent)`` scores the sets that would replace ``parent`` (the current set;
+    None when it has no score yet). It may return None for a set whose first entry it has
+    shown to be no higher than the parent's: such a set can never be taken, so the climb
+    is the same as with every set scored in full."""
+    chosen, best = start, (score([start], None)[0] if start else None)
     while best is None or best[0] < perfect:
         combos = moves(chosen)
         if not combos:
             break
-        top_score, top = max(zip(score(combos), combos, strict=True))
+        scored = [(s, c) for s, c in zip(score(combos, None if best is None else chosen), combos,
+                                         strict=True) if s is not None]
+        if not scored:
+            break
+        top_score, top = max(scored)
         if best is not None and top_score[0] <= best[0]:
             break
         chosen, best = top, top_score
@@ -885,10 +919,11 @@ def choose_greedy(names: list[str], score: Any, size: int, perfect: float
                   ) -> list[str]:
     """Forward selection of at most ``size`` of ``names``.
 
-    ``score(sets)`` gives a comparable score per candidate set (a tuple whose first entry
-    is what a set must raise to grow, for example the terrains it crosses); the set starts
-    as the best single name, and grows by the name whose addition scores highest, as long
-    as that raises the first entry, until ``size`` names or a first entry of ``perfect``.
+    ``score(sets, parent)`` gives a comparable score per candidate set (a tuple whose
+    first entry is what a set must raise to grow, for example the terrains it crosses; or
+    None, see :func:`_climb`); the set starts as the best single name, and grows by the
+    name whose addition scores highest, as long as that raises the first entry, until
+    ``size`` names or a first entry of ``perfect``.
     """
     return _climb((), lambda c: [c + (n,) for n in names if n not in c]
                   if len(c) < size else [], score, perfect)

@@ -219,27 +219,85 @@ def walk_named(name: str, terrain_path: str, *, seconds: float | None = None,
                 progress=progress)
 
 
-def walk_many(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
-              grounds: list[terrain_mod.TileTerrain], *,
-              dt: float = simulate.SimOptions().dt, breakpoints: int = 0) -> dict:
-    """Blind walks from ``x0`` over many tile terrains at once (``vmap`` over terrains).
-
-    Returns ``{"success_rate", "outcomes": {name: count}, "n"}``; a walk succeeds when
-    its stance foot reaches the end of its terrain within :func:`default_seconds`.
-    ``breakpoints``: pad the terrains to at least this many (:func:`terrain.pad`), so
-    that sets of terrains of different lengths share one compiled program.
-    """
+def walk_outcomes(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
+                  grounds: list[terrain_mod.TileTerrain], *,
+                  dt: float = simulate.SimOptions().dt, breakpoints: int = 0,
+                  seconds: float | None = None) -> list[str]:
+    """The outcome of a blind walk from ``x0`` over each of ``grounds``, walked at once
+    (``vmap`` over terrains); a walk succeeds when its stance foot reaches the end of its
+    terrain within ``seconds`` (default: the longest :func:`default_seconds` of
+    ``grounds``). ``breakpoints``: pad the terrains to at least this many
+    (:func:`terrain.pad`), so that sets of terrains of different lengths share one
+    compiled program."""
     stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
     stacked = terrain_mod.pad(stacked, max(breakpoints, int(stacked.xs.shape[-1])))
-    seconds = max(default_seconds(g) for g in grounds)
+    if seconds is None:
+        seconds = max(default_seconds(g) for g in grounds)
     opts = simulate.SimOptions(dt=dt, max_impacts=2, early_exit=True)
     x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float64), (len(grounds), walker.n_state))
     res = simulate.rollout_batch(
         walker, policy, params, x0s, ground=stacked, seconds=seconds,
         foot0=jnp.array([[g.start_x, 0.0] for g in grounds]),
         goal_x=jnp.array([g.end_x for g in grounds]), options=opts, batch_ground=True)
-    outcomes = [walk_outcome(jax.tree_util.tree_map(lambda a, i=i: a[i], res), g.end_x)
-                for i, g in enumerate(grounds)]
-    counts = {name: outcomes.count(name) for name in sorted(set(outcomes))}
-    return {"success_rate": outcomes.count("success") / len(outcomes), "outcomes": counts,
-            "n": len(outcomes)}
+    return [walk_outcome(jax.tree_util.tree_map(lambda a, i=i: a[i], res), g.end_x)
+            for i, g in enumerate(grounds)]
+
+
+def outcome_counts(outcomes: list[str]) -> dict[str, int]:
+    """``{outcome name: count}``, names sorted."""
+    return {name: outcomes.count(name) for name in sorted(set(outcomes))}
+
+
+def walk_many(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
+              grounds: list[terrain_mod.TileTerrain], *,
+              dt: float = simulate.SimOptions().dt, breakpoints: int = 0) -> dict:
+    """Blind walks from ``x0`` over many tile terrains at once (:func:`walk_outcomes`).
+
+    Returns ``{"success_rate", "outcomes": {name: count}, "n"}``.
+    """
+    outcomes = walk_outcomes(walker, policy, params, x0, grounds, dt=dt,
+                             breakpoints=breakpoints)
+    return {"success_rate": outcomes.count("success") / len(outcomes),
+            "outcomes": outcome_counts(outcomes), "n": len(outcomes)}
+
+
+def walk_until_failures(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
+                        grounds: list[terrain_mod.TileTerrain], *,
+                        dt: float = simulate.SimOptions().dt, most_failures: int | None = None,
+                        first: tuple[int, ...] = (), chunk: int = 12) -> dict:
+    """Blind walks over ``grounds`` in chunks of ``chunk`` terrains, stopped as soon as
+    more than ``most_failures`` of them have failed (None: never): a bounded count for a
+    search that only needs to know whether a controller crosses more than some number.
+
+    The terrains listed in ``first`` (indices) are walked first, then the others in order.
+    Every walk has the time bound :func:`walk_many` would give it over all of ``grounds``
+    and one compiled program serves every chunk (the last one is padded with copies of a
+    terrain whose walks are discarded), so a walk's outcome does not depend on its chunk.
+
+    Returns ``{"n", "walked", "complete", "outcomes": {name: count over the walked},
+    "failed": [indices of the walked terrains not crossed]}``, plus ``success_rate`` when
+    every terrain was walked.
+    """
+    if chunk < 1:
+        raise ValueError(f"chunk must be at least 1, got {chunk}")
+    n = len(grounds)
+    order = list(dict.fromkeys([i for i in first if 0 <= i < n] + list(range(n))))
+    seconds = max(default_seconds(g) for g in grounds)
+    breakpoints = max(int(g.to_arrays().xs.shape[-1]) for g in grounds)
+    outcomes: dict[int, str] = {}
+    for at in range(0, n, chunk):
+        part = order[at:at + chunk]
+        padded = part + [part[-1]] * (min(chunk, n) - len(part))
+        walked = walk_outcomes(walker, policy, params, x0, [grounds[i] for i in padded],
+                               dt=dt, breakpoints=breakpoints, seconds=seconds)
+        outcomes.update(zip(part, walked[:len(part)], strict=True))
+        failed = sum(o != "success" for o in outcomes.values())
+        if most_failures is not None and failed > most_failures and len(outcomes) < n:
+            break
+    names = list(outcomes.values())
+    out = {"n": n, "walked": len(outcomes), "complete": len(outcomes) == n,
+           "outcomes": outcome_counts(names),
+           "failed": sorted(i for i, o in outcomes.items() if o != "success")}
+    if out["complete"]:
+        out["success_rate"] = names.count("success") / n
+    return out
