@@ -383,14 +383,12 @@ class Experiment(rundir.RunDir):
         def walk(combo: tuple[str, ...], parent: dict | None) -> dict:
             # a set matters only if it crosses more than its parent: its walks stop once
             # it cannot, the parent's failures walked first (the likeliest to fail again)
-            rings = [(n, by_name[n]) for n in combo]
-            if parent is None:
-                return self.walk_composite(rings, grounds, t.validation_first_seed
-                                           ) | {"rings": list(combo)}
-            return self.walk_composite(
-                rings, grounds, t.validation_first_seed,
-                most_failures=len(grounds) - parent["crossed"] - 1,
-                first=tuple(parent.get("failed", ()))) | {"rings": list(combo)}
+            bound = {} if parent is None else {
+                "most_failures": len(grounds) - parent["crossed"] - 1,
+                "first": tuple(parent.get("failed", ()))}
+            return self.walk_composite([(n, by_name[n]) for n in combo], grounds,
+                                       t.validation_first_seed, **bound
+                                       ) | {"rings": list(combo)}
 
         def score(combos: list[tuple[str, ...]], parent: tuple[str, ...] | None
                   ) -> list[tuple | None]:
