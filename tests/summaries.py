@@ -22,8 +22,10 @@ ADDED_FIGURES = ("mfpt_sigma.png",)
 
 
 #: settings of nested configurations gained after some references were recorded (the
-#: trials' validation terrains, RABBIT's reference has them; the rings' verification)
-ADDED_NESTED_KEYS = {"trials": ("validation", "validation_first_seed"), "ring": ("verify",)}
+#: trials' validation terrains, RABBIT's reference has them, and their walk pieces; the
+#: rings' verification)
+ADDED_NESTED_KEYS = {"trials": ("validation", "validation_first_seed", "validation_walks",
+                                "walk_tiles"), "ring": ("verify",)}
 
 
 def without_added(summary: dict, reference: dict) -> dict:

@@ -57,6 +57,35 @@ def test_options_reach_nested_fields_and_others_are_refused():
         registry.build_config("rabbit", options={"batch": 2})
 
 
+def test_validation_walks_add_pieces_of_the_walk_terrain_to_the_validation_set():
+    """--validation-walks N: the composite's validation set is the trials' kinds, then N
+    wander pieces over the trials' range, seeded apart from the trials; refused with the
+    paper's protocol; a negative count is refused by the configuration."""
+    from types import SimpleNamespace
+
+    plain = registry.build_config("compass")
+    cfg = registry.build_config("compass", options={"validation_walks": 4})
+    assert cfg == dataclasses.replace(plain, trials=dataclasses.replace(plain.trials,
+                                                                        validation_walks=4))
+    base = engine.Experiment.validation_grounds(SimpleNamespace(config=plain))
+    grounds = engine.Experiment.validation_grounds(SimpleNamespace(config=cfg))
+    assert len(base) == 60 and grounds[:60] == base and len(grounds) == 64
+    first = cfg.trials.validation_first_seed
+    for i, g in enumerate(grounds[60:]):
+        assert g.info["generator"] == "wander" and g.info["seed"] == first + i
+        assert (g.info["lo"], g.info["hi"], g.info["step"]) == (-0.15, 0.0, 0.01)
+        assert len(g.tiles) >= cfg.trials.walk_tiles
+    trial_seeds = range(cfg.trials.first_seed, cfg.trials.first_seed + cfg.trials.terrains)
+    assert not set(trial_seeds) & {g.info["seed"] for g in grounds}
+    rabbit = registry.build_config("rabbit", options={"validation_walks": 2})
+    pieces = engine.Experiment.validation_grounds(SimpleNamespace(config=rabbit))[-2:]
+    assert all((p.info["lo"], p.info["hi"]) == (-0.05, 0.15) for p in pieces)
+    with pytest.raises(InputError, match="does not combine with --validation-walks"):
+        registry.build_config("compass", options={"protocol": "paper", "validation_walks": 3})
+    with pytest.raises(InputError, match="validation_walks must be 0 or more"):
+        dataclasses.replace(plain.trials, validation_walks=-1)
+
+
 def test_the_paper_protocol_is_the_papers_stated_settings():
     """``--protocol paper``: the compass run with the paper's 10 downhill iterations, one
     start state per candidate, no step halved and every ring in the composite (eq. 3,

@@ -422,6 +422,28 @@ def test_ctrl_c_while_the_command_starts(tmp_path):
     interrupt(proc, tmp_path / "err")
 
 
+def test_a_run_made_before_settings_added_at_their_defaults_resumes(tmp_path):
+    """A stored configuration lacking settings added later (ADDED_AT_DEFAULT: the
+    validation walks) is the same run while today's values are their defaults; with
+    another value it is a different run."""
+    from manifold_control.experiments import compass
+    from manifold_control.experiments import config as config_mod
+
+    config = compass.CompassConfig.quick()
+    full = config_mod.to_dict(config)
+    old = {**full, "trials": {k: v for k, v in full["trials"].items()
+                              if k not in ("validation_walks", "walk_tiles")}}
+    out = tmp_path / "run"
+    out.mkdir()
+    terrain.write_json_atomic(out / "config.json", old)
+    with rundir.RunDir(str(out), config, "compass", progress=False):
+        pass
+    walks = dataclasses.replace(config, trials=dataclasses.replace(config.trials,
+                                                                   validation_walks=5))
+    with pytest.raises(rundir.InputError, match="different configuration"):
+        rundir.RunDir(str(out), walks, "compass", progress=False)
+
+
 def test_a_run_made_before_later_settings_resumes_with_them(tmp_path):
     """A stored configuration lacking only the settings its class names as later ones
     (the MFPT phase's) resumes, and gains them; any other difference is still refused."""

@@ -114,6 +114,37 @@ def test_rough_terrain_is_the_papers_kind():
     assert winc.max() <= 1e-12 and winc.min() >= -0.15 - 1e-12
 
 
+def test_a_wander_piece_reaches_a_stationary_level_then_turns_at_every_tile():
+    """terrain.wander: from the run-up's 0 one step per tile to a level drawn uniformly,
+    then n_tiles of the reflected walk; seeded; its levels lie in [lo, hi]."""
+    firsts = []
+    for seed in range(200):
+        t = terrain.wander(seed, lo=-0.15, hi=0.0, n_tiles=31)
+        inc = np.array([tile.incline for tile in t.tiles])
+        assert inc[0] == 0.0  # continuous with the flat run-up
+        assert np.allclose(np.abs(np.diff(inc)), 0.01, atol=1e-12)
+        assert inc.max() <= 1e-12 and inc.min() >= -0.15 - 1e-12
+        sweep = len(inc) - 31  # tiles before the walk: 0 down to the drawn level
+        assert np.all(np.diff(inc[:sweep + 1]) < 0)
+        firsts.append(round(inc[sweep] / 0.01))
+        lengths = np.array([tile.length for tile in t.tiles])
+        assert lengths.min() >= 0.4 and lengths.max() <= 1.2
+    # the drawn levels: every one of the 16, none far from 200 / 16 = 12.5 times
+    counts = np.bincount(-np.array(firsts), minlength=16)
+    assert counts.size == 16 and counts.min() >= 3 and counts.max() <= 30
+    assert terrain.wander(3).tiles == terrain.wander(3).tiles
+    assert terrain.wander(3).tiles != terrain.wander(4).tiles
+    # both sides of 0 (RABBIT's range): the way from 0 goes up or down to the level
+    ups = [terrain.wander(s, lo=-0.05, hi=0.15, step=0.025, n_tiles=5) for s in range(40)]
+    assert all(-0.05 - 1e-12 <= tile.incline <= 0.15 + 1e-12 for t in ups for tile in t.tiles)
+    assert any(t.tiles[1].incline < 0 for t in ups if len(t.tiles) > 5)
+    assert any(t.tiles[1].incline > 0 for t in ups if len(t.tiles) > 5)
+    for bad, match in (({"lo": -0.155}, "must include 0"), ({"hi": -0.01}, "must include 0"),
+                       ({"n_tiles": 0}, "n_tiles"), ({"step": 0.0}, "step")):
+        with pytest.raises(terrain.TerrainError, match=match):
+            terrain.wander(0, **bad)
+
+
 def test_a_descent_is_the_first_half_of_its_round_trip():
     trip = terrain.rough(7)
     descent = terrain.rough(7, waypoints=(-0.15,))

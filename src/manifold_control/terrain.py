@@ -247,6 +247,19 @@ def save(path: str | os.PathLike, terrain: TileTerrain) -> None:
     write_json_atomic(path, terrain.to_json())
 
 
+def _reflected_walk(rng: np.random.Generator, k: int, n_tiles: int, top: int) -> list[int]:
+    """``n_tiles`` level indices from ``k``, each one above or below the last with
+    probability 1/2, reflected to stay in ``0 .. top``."""
+    idx = []
+    for _ in range(n_tiles):
+        idx.append(k)
+        move = 1 if rng.random() < 0.5 else -1
+        if not 0 <= k + move <= top:
+            move = -move
+        k += move
+    return idx
+
+
 def rough(
     seed: int,
     *,
@@ -282,14 +295,7 @@ def rough(
             origin = inclines[-1]
             inclines += [origin + sign * step * k for k in range(1, n + 1)]
     elif profile == "walk":
-        k, idx = 0, []
-        for _ in range(n_tiles):
-            idx.append(k)
-            move = 1 if rng.random() < 0.5 else -1
-            if not 0 <= k + move <= n_levels:
-                move = -move
-            k += move
-        inclines = [levels[i] for i in idx]
+        inclines = [levels[i] for i in _reflected_walk(rng, 0, n_tiles, n_levels)]
     else:
         raise TerrainError(f"unknown rough-terrain profile {profile!r} (use 'sweep' or 'walk')")
     lengths = rng.uniform(*length_range, size=len(inclines))
@@ -299,6 +305,50 @@ def rough(
             "extreme": extreme, "step": step, "length_range": list(length_range)}
     if waypoints is not None:
         info["waypoints"] = [float(w) for w in waypoints]
+    terrain = TileTerrain(tiles, runup, info)
+    terrain.validate()
+    return terrain
+
+
+def wander(
+    seed: int,
+    *,
+    lo: float = -0.15,
+    hi: float = 0.0,
+    step: float = 0.01,
+    length_range: tuple[float, float] = (0.4, 1.2),
+    n_tiles: int = 31,
+    runup: float = DEFAULT_RUNUP,
+) -> TileTerrain:
+    """A piece of the stationary random walk of the incline (the MFPT's ``walk`` terrain,
+    :class:`manifold_control.stochastic_terrain.InclineWalk`) reached from the flat run-up.
+
+    The incline goes from 0, one ``step`` per tile as in :func:`rough`'s sweep, to a level
+    drawn uniformly from ``lo, lo + step, ..., hi`` (the walk's stationary distribution),
+    then follows ``n_tiles`` tiles of the walk: each incline ``step`` above or below the
+    last, reflected at ``lo`` and ``hi``. Where the rough terrain's sweep only goes down
+    and back, this piece turns at every level, as the walk does. ``lo <= 0 <= hi`` must
+    be levels (multiples of ``step``). Tile lengths are uniform in ``length_range``; all
+    randomness comes from ``numpy.random.default_rng(seed)``.
+    """
+    if not (math.isfinite(step) and step > 0):
+        raise TerrainError(f"step must be finite and > 0, got {step}")
+    top, zero = round((hi - lo) / step), round(-lo / step)
+    if not (lo <= 0.0 <= hi and math.isclose(lo + zero * step, 0.0, abs_tol=1e-9)
+            and math.isclose(lo + top * step, hi, abs_tol=1e-9)):
+        raise TerrainError(f"the walk's levels from {lo} to {hi} in steps of {step} must "
+                           "include 0 and both ends")
+    if n_tiles < 1:
+        raise TerrainError(f"n_tiles must be 1 or more, got {n_tiles}")
+    rng = np.random.default_rng(seed)
+    target = int(rng.integers(top + 1))
+    way = 1 if target >= zero else -1
+    idx = list(range(zero, target, way)) + _reflected_walk(rng, target, n_tiles, top)
+    lengths = rng.uniform(*length_range, size=len(idx))
+    tiles = tuple(Tile(float(length), float(round(lo + i * step, 10)))
+                  for length, i in zip(lengths, idx, strict=True))
+    info = {"generator": "wander", "seed": seed, "lo": lo, "hi": hi, "step": step,
+            "n_tiles": n_tiles, "length_range": list(length_range)}
     terrain = TileTerrain(tiles, runup, info)
     terrain.validate()
     return terrain

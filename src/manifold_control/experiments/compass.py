@@ -150,7 +150,8 @@ class CompassExperiment(engine.Experiment):
     gif_options = {"fps": 10, "speedup": 3.0}
     projections = ((0, 2, "stance leg: θ_st vs dθ_st"), (1, 3, "swing leg: θ_sw vs dθ_sw"))
     initial_meta = {"branch": "start"}
-    options = {"batch": "search.batch"}  #: candidates per search round
+    #: candidates per search round; validation pieces of the walk terrain
+    options = {"batch": "search.batch", "validation_walks": "trials.validation_walks"}
 
     @staticmethod
     def reward_of(config):

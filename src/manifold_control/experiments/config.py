@@ -37,6 +37,24 @@ def from_dict(cls: type, data: dict) -> Any:
     return cls(**kwargs)
 
 
+def with_added_defaults(config: Any, stored: Any) -> Any:
+    """``stored`` (a configuration's :func:`to_dict`, read back) with the settings that
+    ``config``'s (nested) dataclasses name in ``ADDED_AT_DEFAULT`` filled in where it
+    lacks them and ``config`` holds them at their defaults: settings added after runs
+    were made, whose defaults do what those runs did, so such a run is the same run."""
+    if not (dataclasses.is_dataclass(config) and isinstance(stored, dict)):
+        return stored
+    out = dict(stored)
+    defaults = {f.name: f.default for f in dataclasses.fields(config)}
+    for name in getattr(config, "ADDED_AT_DEFAULT", ()):
+        if name not in out and getattr(config, name) == defaults[name]:
+            out[name] = json.loads(json.dumps(getattr(config, name)))
+    for f in dataclasses.fields(config):
+        if f.name in out:
+            out[f.name] = with_added_defaults(getattr(config, f.name), out[f.name])
+    return out
+
+
 def load_json(path: str | os.PathLike) -> dict:
     try:
         with open(path, encoding="utf-8") as fh:

@@ -156,8 +156,19 @@ class RoughTrials:
     #: the trials' and the showcase's seeds), on which a composite can be chosen
     validation: int = 30
     validation_first_seed: int = 1000
+    #: beyond the paper: validation pieces of the MFPT's ``walk`` terrain besides (seeds
+    #: from ``validation_first_seed``; :meth:`walk_piece`), ``walk_tiles`` tiles of walk each
+    validation_walks: int = 0
+    walk_tiles: int = 31
     #: fields that ``trials.json``'s ``terrains`` records besides ``n``, ``first_seed``, ``step``
     INFO: ClassVar[tuple[str, ...]] = ()
+    #: settings added after runs were made, whose defaults do what those runs did
+    ADDED_AT_DEFAULT: ClassVar[tuple[str, ...]] = ("validation_walks", "walk_tiles")
+
+    def __post_init__(self) -> None:
+        if self.validation_walks < 0 or self.walk_tiles < 1:
+            raise InputError(f"validation_walks must be 0 or more and walk_tiles 1 or more, "
+                             f"got {self.validation_walks} and {self.walk_tiles}")
 
     def waypoints(self) -> dict[str, tuple[float, ...]]:
         """``{kind: inclines visited in turn from 0}``; the first kind is the showcase's and
@@ -182,6 +193,15 @@ class RoughTrials:
         :meth:`range` in the trials' steps and tile lengths (the MFPT's ``walk``)."""
         return st.InclineWalk(*self.range(), self.step, (self.min_length, self.max_length),
                               seed=seed)
+
+    def walk_piece(self, seed: int) -> terrain_mod.TileTerrain:
+        """A validation piece of :meth:`walk`'s terrain: from the run-up's 0 to a level
+        drawn from the walk's stationary distribution, then ``walk_tiles`` tiles of the
+        walk (:func:`manifold_control.terrain.wander`)."""
+        lo, hi = self.range()
+        return terrain_mod.wander(seed, lo=lo, hi=hi, step=self.step,
+                                  length_range=(self.min_length, self.max_length),
+                                  n_tiles=self.walk_tiles)
 
     def info(self) -> dict:
         return {"n": self.terrains, "first_seed": self.first_seed, "step": self.step,
@@ -413,11 +433,13 @@ class Experiment(rundir.RunDir):
         return sorted(choose_greedy(usable, score, size, len(grounds))), tested
 
     def validation_grounds(self) -> list[terrain_mod.TileTerrain]:
-        """The trials' ``validation`` terrains of every kind, seeded from
-        ``validation_first_seed`` (none is a trial terrain)."""
+        """The trials' ``validation`` terrains of every kind, then ``validation_walks``
+        pieces of the MFPT's ``walk`` terrain (:meth:`RoughTrials.walk_piece`), seeded from
+        ``validation_first_seed`` (none is a trial terrain or an MFPT draw)."""
         t = self.config.trials
-        return [t.terrain(t.validation_first_seed + i, kind)
-                for kind in t.waypoints() for i in range(t.validation)]
+        return ([t.terrain(t.validation_first_seed + i, kind)
+                 for kind in t.waypoints() for i in range(t.validation)]
+                + [t.walk_piece(t.validation_first_seed + i) for i in range(t.validation_walks)])
 
     def ring_beta(self, chosen: list[str], candidates: dict | None, by_name: dict
                   ) -> tuple[float, dict | None]:

@@ -114,7 +114,8 @@ class HzdExperiment(engine.Experiment):
     showcase_figure, showcase_every = "fig3_rough_terrain.png", 0.2
     gif_options = {"speedup": 2.0}
     options = {"eta_fraction": "eta_fraction", "u_max": "u_max",
-               "effort_form": "effort_form", "anchor": "anchor_incline"}
+               "effort_form": "effort_form", "anchor": "anchor_incline",
+               "validation_walks": "trials.validation_walks"}
 
     @staticmethod
     def reward_of(config):

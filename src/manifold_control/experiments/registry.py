@@ -41,7 +41,8 @@ def experiment_names() -> tuple[str, ...]:
 #: ``reproduce`` options that belong to some experiments only (their ``configure``), and
 #: ``protocol`` (``paper``: the configuration's ``paper()``, where the paper has the
 #: experiment)
-EXPERIMENT_OPTIONS = ("batch", "eta_fraction", "u_max", "effort_form", "anchor", "protocol")
+EXPERIMENT_OPTIONS = ("batch", "eta_fraction", "u_max", "effort_form", "anchor",
+                      "validation_walks", "protocol")
 PROTOCOLS = ("default", "paper")
 
 

@@ -417,11 +417,13 @@ class RunDir:
         """Write ``config.json``, or check that it holds this configuration. Settings the
         configuration names in ``LATER_SETTINGS`` (added after runs were made with it, and
         read only by phases that come after every older one) may be missing from a
-        stored configuration: the run then resumes with today's values, written in."""
+        stored configuration: the run then resumes with today's values, written in.
+        Settings named in a part's ``ADDED_AT_DEFAULT`` may be missing too where today's
+        value is the default (:func:`config.with_added_defaults`)."""
         path = self.path("config.json")
         data = config_mod.to_dict(self.config)
         if os.path.exists(path):
-            stored = self._load_json("config.json")
+            stored = config_mod.with_added_defaults(self.config, self._load_json("config.json"))
             later = [k for k in getattr(self.config, "LATER_SETTINGS", ())
                      if isinstance(stored, dict) and k not in stored and k in data]
             if later and {k: v for k, v in data.items() if k not in later} == stored:
