@@ -260,6 +260,18 @@ def _reflected_walk(rng: np.random.Generator, k: int, n_tiles: int, top: int) ->
     return idx
 
 
+def _tiled(rng: np.random.Generator, inclines: list[float],
+           length_range: tuple[float, float], runup: float, info: dict) -> TileTerrain:
+    """The validated terrain of ``inclines`` (rounded to 1e-10), each tile's length drawn
+    next from ``rng``, uniform in ``length_range``."""
+    lengths = rng.uniform(*length_range, size=len(inclines))
+    tiles = tuple(Tile(float(length), float(round(p, 10)))
+                  for length, p in zip(lengths, inclines, strict=True))
+    terrain = TileTerrain(tiles, runup, info)
+    terrain.validate()
+    return terrain
+
+
 def rough(
     seed: int,
     *,
@@ -298,16 +310,11 @@ def rough(
         inclines = [levels[i] for i in _reflected_walk(rng, 0, n_tiles, n_levels)]
     else:
         raise TerrainError(f"unknown rough-terrain profile {profile!r} (use 'sweep' or 'walk')")
-    lengths = rng.uniform(*length_range, size=len(inclines))
-    tiles = tuple(Tile(float(length), float(round(p, 10)))
-                  for length, p in zip(lengths, inclines, strict=True))
     info = {"generator": "rough", "seed": seed, "profile": profile, "start": start,
             "extreme": extreme, "step": step, "length_range": list(length_range)}
     if waypoints is not None:
         info["waypoints"] = [float(w) for w in waypoints]
-    terrain = TileTerrain(tiles, runup, info)
-    terrain.validate()
-    return terrain
+    return _tiled(rng, inclines, length_range, runup, info)
 
 
 def wander(
@@ -344,11 +351,6 @@ def wander(
     target = int(rng.integers(top + 1))
     way = 1 if target >= zero else -1
     idx = list(range(zero, target, way)) + _reflected_walk(rng, target, n_tiles, top)
-    lengths = rng.uniform(*length_range, size=len(idx))
-    tiles = tuple(Tile(float(length), float(round(lo + i * step, 10)))
-                  for length, i in zip(lengths, idx, strict=True))
     info = {"generator": "wander", "seed": seed, "lo": lo, "hi": hi, "step": step,
             "n_tiles": n_tiles, "length_range": list(length_range)}
-    terrain = TileTerrain(tiles, runup, info)
-    terrain.validate()
-    return terrain
+    return _tiled(rng, [lo + i * step for i in idx], length_range, runup, info)
