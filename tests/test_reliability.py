@@ -293,6 +293,10 @@ def valid_pieces(out) -> dict[str, bytes]:
                                                "crossed": [True]},
         "measurements/validation/all-ring_start.json": {
             "success_rate": 0.5, "outcomes": {}, "n": 2, "crossed": [True, False]},
+        # a walk stopped once it could not beat its parent (walk_until_failures)
+        "measurements/validation/all-ring_down_01.json": {
+            "n": 90, "walked": 24, "complete": False, "outcomes": {"fall": 3},
+            "failed": [0, 4, 7], "crossed": None},
         "measurements/mfpt/iid_ring_start.json": {
             "mfpt": 9.1, "ci_low": 8.0, "ci_high": 10.5, "falls": 221, "steps": 2016,
             "walks": 253, "outcomes": {"fall": 221, "budget": 32}, "settled": True},

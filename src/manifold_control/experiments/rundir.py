@@ -66,8 +66,9 @@ JSON_PIECES: dict[str, dict[str, tuple[str, ...]]] = {
     "rings/*_stopped.json": {"stopped": ()},
     "measurements/partners/*.json": {"success_rate": (), "outcomes": (), "n": (),
                                      "crossed": ()},
-    "measurements/validation/*.json": {"success_rate": (), "outcomes": (), "n": (),
-                                       "crossed": ()},
+    # a validation walk may have been stopped (walking.walk_until_failures): no
+    # success_rate then, and crossed is None
+    "measurements/validation/*.json": {"outcomes": (), "n": (), "crossed": ()},
     "measurements/mfpt/*.json": {"mfpt": (), "ci_low": (), "ci_high": (), "falls": (),
                                  "steps": (), "walks": (), "outcomes": (), "settled": ()},
     "measurements/*.json": {"name": (), "incline": (), "margins": ("lower", "upper")},
