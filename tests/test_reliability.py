@@ -177,6 +177,14 @@ def test_the_incline_limit_of_terrain_files_is_the_limit_of_every_option():
                 parse(args + [str(terrain.MAX_INCLINE + 1e-9)])
 
 
+def test_an_option_given_its_default_value_is_accepted():
+    """Passing an option its documented default (``--validation-walks 0``: off) parses to
+    the same namespace as leaving it out."""
+    parse = cli.build_parser().parse_args
+    for command in (["reproduce", "compass"], ["sweep", "compass", "--seeds", "0-1"]):
+        assert parse(command + ["--validation-walks", "0"]) == parse(command)
+
+
 def test_terrain_files_are_bounded():
     with pytest.raises(terrain.TerrainError, match="tiles"):
         terrain.TileTerrain((terrain.Tile(0.5, 0.0),) * (terrain.MAX_TILES + 1)).validate()

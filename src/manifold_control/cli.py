@@ -440,7 +440,7 @@ def _experiment_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--effort-form", choices=EFFORT_FORMS, default=None,
                    help="RABBIT: eq. 8's effort term: 'torque' (u.u/u_max^2)^3/6, the "
                         "default, or 'printed' (u.u/u_max)^3/6 as typeset")
-    p.add_argument("--validation-walks", type=v.count(1, 10_000, "a count of terrains"),
+    p.add_argument("--validation-walks", type=v.count(0, 10_000, "a count of terrains"),
                    default=0,
                    help="beyond the paper: choose the composite also on this many pieces of "
                         "the MFPT's 'walk' terrain (the incline turning at every level), "
