@@ -308,6 +308,11 @@ def valid_pieces(out) -> dict[str, bytes]:
         "measurements/mfpt/iid_ring_start.json": {
             "mfpt": 9.1, "ci_low": 8.0, "ci_high": 10.5, "falls": 221, "steps": 2016,
             "walks": 253, "outcomes": {"fall": 221, "budget": 32}, "settled": True},
+        # a held-out draw of ``mfpt-held-out``, kept beside the run's own pieces
+        "measurements/mfpt_held_out/walk_composite_seed1_strides2000.json": {
+            "method": "montecarlo", "mfpt": 168.0, "ci_low": 96.0, "ci_high": 325.0,
+            "falls": 12, "steps": 2016, "walks": 44, "outcomes": {"fall": 12, "budget": 32},
+            "settled": True},
         "trials.json": {"showcase": {"outcome": "success"}, "stats": {}},
         "rings/down_stopped.json": {"stopped": None},
     }

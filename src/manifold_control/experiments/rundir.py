@@ -71,8 +71,18 @@ JSON_PIECES: dict[str, dict[str, tuple[str, ...]]] = {
     "measurements/validation/*.json": {"outcomes": (), "n": (), "crossed": ()},
     "measurements/mfpt/*.json": {"mfpt": (), "ci_low": (), "ci_high": (), "falls": (),
                                  "steps": (), "walks": (), "outcomes": (), "settled": ()},
+    # the draws of ``mfpt-held-out`` (experiments.held_out), kept in the run directory
+    "measurements/mfpt_held_out/*.json": {"mfpt": (), "falls": (), "steps": ()},
     "measurements/*.json": {"name": (), "incline": (), "margins": ("lower", "upper")},
 }
+
+
+def _matches(relpath: str, pattern: str) -> bool:
+    """Whether ``relpath`` matches ``pattern`` folder by folder (a ``*`` stays within one
+    folder: ``measurements/*.json`` is a margins piece, not any JSON below it)."""
+    parts, wanted = relpath.replace(os.sep, "/").split("/"), pattern.split("/")
+    return len(parts) == len(wanted) and all(
+        fnmatch.fnmatch(part, want) for part, want in zip(parts, wanted, strict=True))
 
 
 class RunDirBusy(InputError):
@@ -360,7 +370,7 @@ class RunDir:
                 "is ")
             raise self._damaged(relpath, problem) from None
         spec = next((spec for pattern, spec in JSON_PIECES.items()
-                     if fnmatch.fnmatch(relpath, pattern)), {})
+                     if _matches(relpath, pattern)), {})
         problem = _missing(data, spec)
         if problem is None and relpath == TIMINGS and not all(
                 isinstance(p, dict) for p in (data["parts"] if isinstance(data["parts"], list)
@@ -385,10 +395,9 @@ class RunDir:
         for folder, _, names in sorted(os.walk(self.out)):
             for name in sorted(names):
                 relpath = os.path.relpath(os.path.join(folder, name), self.out)
-                if relpath.endswith(".json") and any(
-                        fnmatch.fnmatch(relpath, p) for p in JSON_PIECES):
+                if relpath.endswith(".json") and any(_matches(relpath, p) for p in JSON_PIECES):
                     self._load_json(relpath)
-                elif fnmatch.fnmatch(relpath, "rings/*.npz"):
+                elif _matches(relpath, "rings/*.npz"):
                     self._read_ring(relpath)
                 elif relpath == "rough_terrain.json":
                     try:
