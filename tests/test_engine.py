@@ -6,7 +6,7 @@ import types
 import numpy as np
 import pytest
 
-from manifold_control import simulate
+from manifold_control import profiling, simulate
 from manifold_control import terrain as terrain_mod
 from manifold_control.errors import InputError
 from manifold_control.experiments import compass, engine, rabbit, registry, threelink, walking
@@ -228,8 +228,15 @@ def test_walks_stop_once_more_terrains_failed_than_allowed(compass):
     args = (compass, simulate.ZeroPolicy(1), None, fixed_point, grounds)
     at_once = walking.walk_outcomes(*args)
     assert [o == "success" for o in at_once] == [s < 0 for s in slopes]
-    full = walking.walk_until_failures(*args, chunk=3)
+    counter = profiling.counter()
+    before = counter.snapshot().simulated_s
+    walking.walk_outcomes(*args)
+    between = counter.snapshot().simulated_s
+    full = walking.walk_until_failures(*args, chunk=3)  # 3 chunks, the last padded with 2
     assert full["complete"] and full["walked"] == 7 and full["failed"] == [1, 3, 6]
+    # the experience counted is the 7 walks', not the padding's copies
+    assert counter.snapshot().simulated_s - between == pytest.approx(between - before,
+                                                                      rel=1e-9)
     assert full["outcomes"] == walking.outcome_counts(at_once)
     assert full["success_rate"] == walking.walk_many(*args)["success_rate"] == 4 / 7
     # terrain 3 walked first: with terrain 1 that is two failures in the first chunk

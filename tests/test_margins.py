@@ -1,8 +1,10 @@
-"""The 10 s margin test's batched walks: padding the batch changes no outcome."""
+"""The 10 s margin test's batched walks: padding the batch changes no outcome and is not
+counted as experience."""
 
+import numpy as np
 import pytest
 
-from manifold_control import simulate
+from manifold_control import profiling, simulate, terrain
 from manifold_control.analysis import margins
 from manifold_control.walkers import base
 
@@ -12,12 +14,21 @@ def test_walk_inclines_pads_the_batch_without_changing_outcomes(compass):
     opts = simulate.SimOptions(dt=1e-2)
     # 3 inclines run in a batch of 4 (the last repeated); each outcome is its own walk's
     three = [-0.0525, 0.05, -0.3]
+    before = profiling.counter().snapshot().simulated_s
     codes = margins.walk_inclines(compass, simulate.ZeroPolicy(1), None, x0, three,
                                   seconds=3.0, options=opts)
+    counted = profiling.counter().snapshot().simulated_s - before
     assert codes.shape == (3,)
     alone = [int(margins.walk_inclines(compass, simulate.ZeroPolicy(1), None, x0, [phi],
                                        seconds=3.0, options=opts)[0]) for phi in three]
     assert codes.tolist() == alone
+    # the experience counted is the three walks', not the padding's fourth
+    walks = simulate.rollout_batch(
+        compass, simulate.ZeroPolicy(1), None, np.tile(x0, (3, 1)),
+        ground=terrain.stack([terrain.slope(phi) for phi in three]), seconds=3.0,
+        options=simulate.SimOptions(dt=1e-2, early_exit=True), batch_ground=True)
+    assert counted == pytest.approx(float(np.sum(walks.time)), rel=1e-9)
+
     # the passive gait walks its own slope and fails on an uphill and a steep downhill
     assert alone[0] == base.RUNNING and alone[1] != base.RUNNING and alone[2] != base.RUNNING
 

@@ -230,6 +230,11 @@ it)."""
         float(np.sum(batch.time)))
     jax.jit(lambda x: _run(compass, x, seconds=0.5).x)(x0)
     assert counter.snapshot().simulated_s == after_batch.simulated_s
+    # lanes past ``lanes`` pad the batch to a shared program's shape: not counted
+    simulate.rollout_batch(compass, ZERO, None, jnp.stack([x0] * 3), ground=terrain.slope(PHI),
+                           seconds=0.7, lanes=2)
+    assert counter.snapshot().simulated_s - after_batch.simulated_s == pytest.approx(
+        float(np.sum(batch.time[:2])))
 
 
 def _constant_torque(params, x):

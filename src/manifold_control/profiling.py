@@ -107,10 +107,12 @@ def counter() -> Counter:
         return _counter
 
 
-def record_simulated(end_times: Any) -> None:
+def record_simulated(end_times: Any, lanes: int | None = None) -> None:
     """Count the simulated time of a finished rollout: ``end_times`` is its clock at the
-    end, () or (B,) for a batch (every trajectory starts at 0). A traced value (a rollout
-    inside a transformation: its caller records the result) is ignored.
+    end, () or (B,) for a batch (every trajectory starts at 0); ``lanes``: of the first
+    ``lanes`` only (the rest pad the batch to a shared program's shape: copies, not
+    experience). A traced value (a rollout inside a transformation: its caller records
+    the result) is ignored.
 
     Each trajectory counts once: the derivatives that forward or reverse mode carry
     along it (Jacobians of the stride map, gradients of eq. 6) are information the model
@@ -118,7 +120,8 @@ def record_simulated(end_times: Any) -> None:
     """
     if isinstance(end_times, jax.core.Tracer):
         return
-    counter().add_simulated(float(np.sum(np.asarray(end_times, dtype=float))))
+    times = np.asarray(end_times, dtype=float)
+    counter().add_simulated(float(np.sum(times if lanes is None else times[:lanes])))
 
 
 def table(phases: dict[str, dict]) -> str:

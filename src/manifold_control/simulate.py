@@ -588,6 +588,7 @@ def rollout_batch(
     batch_params: bool = False,
     batch_ground: bool = False,
     compile_only: bool = False,
+    lanes: int | None = None,
 ) -> Rollout | Callable[[], Rollout]:
     """Batched :func:`rollout` with ``vmap``: x0 is (B, n); ``params`` and ``ground`` are
     batched along their leading axis when ``batch_params`` / ``batch_ground`` say so;
@@ -595,13 +596,17 @@ def rollout_batch(
 
     With ``compile_only`` the function is compiled ahead of time and a zero-argument
     callable that runs it is returned (to time the simulation without compilation).
+    ``lanes``: only the first ``lanes`` rows are trajectories the caller wants; the rest
+    pad the batch to the shape of a shared compiled program, and their simulated time is
+    not counted (:func:`profiling.record_simulated`).
     """
     fn, args, static = _prepare(walker, policy, params, x0, ground, seconds, foot0, goal_x,
                                 options, reward, (batch_params, batch_ground))
     if compile_only:
         compiled = fn.lower(*args, **static).compile()
-        return lambda: _recorded(_cut_log(compiled(*args), options.max_impacts, batched=True))
-    return _recorded(_cut_log(fn(*args, **static), options.max_impacts, batched=True))
+        return lambda: _recorded(_cut_log(compiled(*args), options.max_impacts, batched=True),
+                                 lanes)
+    return _recorded(_cut_log(fn(*args, **static), options.max_impacts, batched=True), lanes)
 
 
 class FirstImpacts(NamedTuple):
@@ -672,7 +677,7 @@ def _first_impacts_batch(params, x0, grounds, foot0, limits, *, walker, policy, 
 def first_impacts(walker: base.Walker, policy: Policy, params: Any, x0: Array, *,
                   grounds: terrain_mod.Terrain, seconds: float,
                   options: SimOptions = SimOptions(),
-                  foot0: Array | None = None) -> FirstImpacts:
+                  foot0: Array | None = None, lanes: int | None = None) -> FirstImpacts:
     """The first heel strike from each state of ``x0`` (B, n) on each of its grounds
     (``grounds`` of shape (B, G, K)): the strides of :func:`rollout_batch` with
     ``stop_after=1`` from every (state, ground) pair, for one integrated flow per state
@@ -681,7 +686,8 @@ def first_impacts(walker: base.Walker, policy: Policy, params: Any, x0: Array, *
     (every mesh point times every terrain bin) cost one flow per point.
 
     ``options`` as for an ``early_exit`` rollout (``dt``, ``max_step_time``); the rollout
-    ends at the first impact of every ground. ``seconds`` bounds the flow.
+    ends at the first impact of every ground. ``seconds`` bounds the flow. ``lanes``: as
+    for :func:`rollout_batch`, the states past the first ``lanes`` pad the batch.
     """
     n_steps = int(math.ceil(seconds / options.dt - 1e-9))
     limits = limits_for(n_steps, dataclasses.replace(options, stop_after=1))
@@ -693,13 +699,14 @@ def first_impacts(walker: base.Walker, policy: Policy, params: Any, x0: Array, *
                              (x0.shape[0], 2))
     res = _first_impacts_batch(params, x0, grounds, foot0, limits, walker=walker,
                                policy=policy, options=options)
-    profiling.record_simulated(res.flow_time)
+    profiling.record_simulated(res.flow_time, lanes)
     return res
 
 
-def _recorded(result: Rollout) -> Rollout:
-    """``result``, its simulated time counted (:func:`profiling.record_simulated`)."""
-    profiling.record_simulated(result.time)
+def _recorded(result: Rollout, lanes: int | None = None) -> Rollout:
+    """``result``, its simulated time counted (:func:`profiling.record_simulated`): of
+    its first ``lanes`` rows only, where the rest pad a batch."""
+    profiling.record_simulated(result.time, lanes)
     return result
 
 

@@ -59,7 +59,8 @@ def walk_inclines(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
 
     The batch is padded to a power of two (repeating the last incline), so the margin
     searches of many controllers, whose grids differ in length, share a few compiled
-    programs: a compass ring's 10 s batch compiles in ~20 s and runs in ~0.15 s.
+    programs: a compass ring's 10 s batch compiles in ~20 s and runs in ~0.15 s. The
+    padding's walks are not counted as simulated time.
     """
     inclines = np.asarray(inclines, dtype=float)
     count = inclines.size
@@ -70,7 +71,7 @@ def walk_inclines(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
     x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float64), (inclines.size, walker.n_state))
     res = simulate.rollout_batch(walker, policy, params, x0s, ground=grounds, seconds=seconds,
                                  options=dataclasses.replace(options, early_exit=True),
-                                 batch_ground=True)
+                                 batch_ground=True, lanes=count)
     return np.asarray(res.outcome)[:count]
 
 

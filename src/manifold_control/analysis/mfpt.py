@@ -97,11 +97,13 @@ class Strides:
     def _pieces(self, piece: Callable[..., tuple], chunk: int,
                 *arrays: np.ndarray) -> list[np.ndarray]:
         """``piece`` on every ``chunk`` rows of ``arrays`` (padded with copies of the last
-        row to ``chunk``), on ``threads`` threads; its columns."""
+        row to ``chunk``, told how many rows are real: ``lanes``), on ``threads`` threads;
+        its columns."""
         def padded(cut: slice) -> tuple:
             rows = arrays[0][cut].shape[0]
             take = np.concatenate([np.arange(rows), np.full(chunk - rows, rows - 1)])
-            return tuple(np.asarray(c)[:rows] for c in piece(*(a[cut][take] for a in arrays)))
+            return tuple(np.asarray(c)[:rows]
+                         for c in piece(*(a[cut][take] for a in arrays), lanes=rows))
 
         cuts = [slice(s, s + chunk) for s in range(0, arrays[0].shape[0], chunk)]
         if self.threads > 1 and len(cuts) > 1:
@@ -111,19 +113,21 @@ class Strides:
             out = [padded(c) for c in cuts]
         return [np.concatenate(c) for c in zip(*out, strict=True)]
 
-    def _strides(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
+    def _strides(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray, *, lanes: int) -> tuple:
         res = simulate.rollout_batch(
             self.walker, self.policy, self.params, jnp.asarray(x),
             ground=terrain_mod.Terrain(jnp.asarray(xs), jnp.asarray(ys)),
-            seconds=self.seconds + 2 * self.dt, options=self.options, batch_ground=True)
+            seconds=self.seconds + 2 * self.dt, options=self.options, batch_ground=True,
+            lanes=lanes)
         return (res.outcome, res.n_impacts, res.impacts.x_post[:, 0],
                 res.impacts.foot[:, 0, 0], res.impacts.time[:, 0])
 
-    def _first_impacts(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> tuple:
+    def _first_impacts(self, x: np.ndarray, xs: np.ndarray, ys: np.ndarray, *,
+                       lanes: int) -> tuple:
         res = simulate.first_impacts(
             self.walker, self.policy, self.params, jnp.asarray(x),
             grounds=terrain_mod.Terrain(jnp.asarray(xs), jnp.asarray(ys)),
-            seconds=self.seconds + 2 * self.dt, options=self.options)
+            seconds=self.seconds + 2 * self.dt, options=self.options, lanes=lanes)
         return res.outcome, res.n_impacts, res.x_post, res.foot[..., 0], res.time
 
     def __call__(self, x: np.ndarray, ground: Any) -> StrideBatch:
