@@ -9,7 +9,7 @@ import shutil
 import pytest
 
 from manifold_control import cli
-from manifold_control.experiments import sweep
+from manifold_control.experiments import registry, rundir, sweep
 
 #: what may differ between two runs of the same seed: timings
 TIMINGS = ("wall_s",)
@@ -131,6 +131,20 @@ def test_held_out_mfpt_of_a_sweep(local_sweep, tmp_path, capsys):
     assert st["n"] + st["undefined"] == 2
     for page in (os.path.join(run, "report.html"), os.path.join(str(out), "report.html")):
         assert 'id="mfpt-held-out"' in open(page).read()
+    # the run directory opens again with the held-out draws among its pieces (a copy: the
+    # sweep is shared)
+    copy = tmp_path / "seed0"
+    shutil.copytree(run, copy)
+    with rundir.RunDir(str(copy), registry.build_config("compass", quick=True), "compass",
+                       progress=False):
+        pass
+    # and a damaged draw is reported in one line that names it
+    piece = sorted((copy / "measurements" / "mfpt_held_out").iterdir())[0]
+    piece.write_text("{}")
+    assert cli.main(["mfpt-held-out", str(copy), "--seeds", "1-2", "--quiet"]) == 2
+    assert capsys.readouterr().err.strip() == (
+        f"manifold-control: error: {piece} is damaged (lacks 'mfpt'); delete it and rerun "
+        "to recompute it")
     # a rerun reads the cached estimates and writes the same figures
     assert cli.main(argv) == 0
     assert json.loads(capsys.readouterr().out) == data

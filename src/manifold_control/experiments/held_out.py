@@ -34,7 +34,7 @@ from manifold_control.analysis import markov
 from manifold_control.analysis import mfpt as mfpt_mod
 from manifold_control.errors import InputError
 from manifold_control.experiments import config as config_mod
-from manifold_control.experiments import engine, sweep, walking
+from manifold_control.experiments import engine, rundir, sweep, walking
 
 HELD_OUT_JSON = "mfpt_held_out.json"
 SCHEMA = 1
@@ -125,10 +125,11 @@ def check_run(run: str, seeds: tuple[int, ...] = SEEDS, *, bar: Any = None,
         for name in (best, "composite"):
             per_seed, estimate = [], None
             for seed in seeds:
-                path = os.path.join(run, "measurements", "mfpt_held_out",
-                                    f"{label}_{name}_seed{seed}_strides{budget}.json")
+                relpath = os.path.join("measurements", "mfpt_held_out",
+                                       f"{label}_{name}_seed{seed}_strides{budget}.json")
+                path = os.path.join(run, relpath)
                 if os.path.exists(path):
-                    row = config_mod.load_json(path)
+                    row = rundir.load_piece(run, relpath)
                 else:
                     estimate = estimate or _walks(run, summary, label, name)
                     row = estimate(seed)

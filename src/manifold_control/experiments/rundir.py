@@ -186,6 +186,36 @@ class _Lock:
                 pass
 
 
+def damaged(out: str, relpath: str, problem: str) -> DamagedPiece:
+    """The one-line error of piece ``relpath`` of run directory ``out``: what is wrong,
+    and what to do."""
+    what = ("delete the run directory, or this file alone if the run's options are "
+            "unchanged" if relpath == "config.json" else "delete it and rerun to recompute it")
+    return DamagedPiece(f"{os.path.join(out, relpath)} is damaged ({problem}); {what}")
+
+
+def load_piece(out: str, relpath: str) -> Any:
+    """JSON piece ``relpath`` of run directory ``out``, checked against
+    :data:`JSON_PIECES`; :class:`DamagedPiece` if it cannot be read or lacks what is read
+    back from it."""
+    path = os.path.join(out, relpath)
+    try:
+        data = config_mod.load_json(path)
+    except InputError as exc:
+        problem = str(exc).removeprefix(path).lstrip(": ").removeprefix("is ")
+        raise damaged(out, relpath, problem) from None
+    spec = next((spec for pattern, spec in JSON_PIECES.items()
+                 if _matches(relpath, pattern)), {})
+    problem = _missing(data, spec)
+    if problem is None and relpath == TIMINGS and not all(
+            isinstance(p, dict) for p in (data["parts"] if isinstance(data["parts"], list)
+                                          else [None])):
+        problem = "'parts' is not a list of objects"
+    if problem:
+        raise damaged(out, relpath, problem)
+    return data
+
+
 def _missing(data: Any, spec: dict[str, tuple[str, ...]]) -> str | None:
     """First key of ``spec`` that ``data`` lacks (``"margins.lower"``), or None."""
     if not isinstance(data, dict):
@@ -355,30 +385,10 @@ class RunDir:
         print(f"warning: {self.out}: {message}", file=sys.stderr)
 
     def _damaged(self, relpath: str, problem: str) -> DamagedPiece:
-        what = ("delete the run directory, or this file alone if the run's options are "
-                "unchanged" if relpath == "config.json" else
-                "delete it and rerun to recompute it")
-        return DamagedPiece(f"{self.path(relpath)} is damaged ({problem}); {what}")
+        return damaged(self.out, relpath, problem)
 
     def _load_json(self, relpath: str) -> Any:
-        """A JSON piece, checked against :data:`JSON_PIECES`; :class:`DamagedPiece` if it
-        cannot be read or lacks what the run reads."""
-        try:
-            data = config_mod.load_json(self.path(relpath))
-        except InputError as exc:
-            problem = str(exc).removeprefix(self.path(relpath)).lstrip(": ").removeprefix(
-                "is ")
-            raise self._damaged(relpath, problem) from None
-        spec = next((spec for pattern, spec in JSON_PIECES.items()
-                     if _matches(relpath, pattern)), {})
-        problem = _missing(data, spec)
-        if problem is None and relpath == TIMINGS and not all(
-                isinstance(p, dict) for p in (data["parts"] if isinstance(data["parts"], list)
-                                              else [None])):
-            problem = "'parts' is not a list of objects"
-        if problem:
-            raise self._damaged(relpath, problem)
-        return data
+        return load_piece(self.out, relpath)
 
     def _remove_temporaries(self) -> None:
         removed = 0
