@@ -28,7 +28,6 @@ def test_walk_inclines_pads_the_batch_without_changing_outcomes(compass):
         ground=terrain.stack([terrain.slope(phi) for phi in three]), seconds=3.0,
         options=simulate.SimOptions(dt=1e-2, early_exit=True), batch_ground=True)
     assert counted == pytest.approx(float(np.sum(walks.time)), rel=1e-9)
-
     # the passive gait walks its own slope and fails on an uphill and a steep downhill
     assert alone[0] == base.RUNNING and alone[1] != base.RUNNING and alone[2] != base.RUNNING
 
