@@ -2,6 +2,7 @@
 walk the experiment's trial terrains, resume and refuse another configuration."""
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -63,22 +64,25 @@ def test_a_stopped_ppo_training_resumes_exactly(tmp_path, monkeypatch):
     config = baseline.BaselineConfig(model="compass", budget_seconds=5.0, seed=2, n_envs=4,
                                      eval_terrains=1)
 
+    def stop_after_first_checkpoint(out, config):
+        real = baseline._checkpoint
+
+        def checkpoint_then_stop(*args):
+            real(*args)
+            raise KeyboardInterrupt
+
+        monkeypatch.setattr(baseline, "_checkpoint", checkpoint_then_stop)
+        with pytest.raises(KeyboardInterrupt):
+            baseline.run(out, config, progress=False)
+        monkeypatch.setattr(baseline, "_checkpoint", real)
+        assert os.path.exists(os.path.join(out, baseline.CHECKPOINT))
+        assert not os.path.exists(os.path.join(out, "summary.json"))
+
     def train(name, rollouts, stop=False, config=config):
         monkeypatch.setattr(baseline, "CHECKPOINT_ROLLOUTS", rollouts)
         out = str(tmp_path / name)
         if stop:
-            real = baseline._checkpoint
-
-            def checkpoint_then_stop(*args):
-                real(*args)
-                raise KeyboardInterrupt
-
-            monkeypatch.setattr(baseline, "_checkpoint", checkpoint_then_stop)
-            with pytest.raises(KeyboardInterrupt):
-                baseline.run(out, config, progress=False)
-            assert (tmp_path / name / baseline.CHECKPOINT).exists()
-            assert not (tmp_path / name / "summary.json").exists()
-            monkeypatch.setattr(baseline, "_checkpoint", real)
+            stop_after_first_checkpoint(out, config)
         summary = baseline.run(out, config, progress=False)
         with np.load(tmp_path / name / "policy.npz", allow_pickle=False) as z:
             params = {k: z[k] for k in z.files if k.startswith("param/")}
@@ -112,7 +116,22 @@ def test_a_stopped_ppo_training_resumes_exactly(tmp_path, monkeypatch):
         assert baseline.score_policy(policy, scored_config, meta["action_scale"],
                                      deterministic=True) == mark["trials"]
         assert json.loads((tmp_path / name / baseline.MILESTONES).read_text()) == [mark]
+    # a milestone added when a stopped training is rerun is scored if the training has
+    # not reached it (the first rollout ends at 4.8 s), and refused if it has
+    stop_after_first_checkpoint(str(tmp_path / "extended"), replace(config, score_at=(1.0,)))
+    with pytest.raises(baseline.InputError, match="past it already"):
+        baseline.run(str(tmp_path / "extended"), replace(config, score_at=(1.0, 2.0)),
+                     progress=False)
+    extended = baseline.run(str(tmp_path / "extended"), replace(config, score_at=(1.0, 4.9)),
+                            progress=False)
+    assert [m["budget_seconds"] for m in extended["milestones"]] == [1.0, 4.9]
+    assert extended["milestones"][1]["env_steps"] == once["env_steps"]
+    for key in ("trials", "simulated_seconds", "env_steps", "episodes"):
+        assert extended[key] == once[key], key
     with pytest.raises(baseline.InputError, match="another configuration"):
+        baseline.run(str(tmp_path / "scored"), replace(config, score_at=(4.9,)),
+                     progress=False)
+    with pytest.raises(baseline.InputError, match="is finished"):
         baseline.run(str(tmp_path / "once"), scored_config, progress=False)
     with pytest.raises(baseline.InputError, match="between 0 and"):
         baseline.run(str(tmp_path / "bad"), replace(config, score_at=(5.0,)), progress=False)

@@ -652,7 +652,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="walk only the first N trial terrains of each kind (default: all)")
     p.add_argument("--score-at", type=_budgets, default=(), metavar="S1,S2,...",
                    help="PPO: also save and score the policy after these simulated seconds "
-                        "of the training (each below --budget-seconds)")
+                        "of the training (each below --budget-seconds; a stopped training "
+                        "may be rerun with budgets it has not reached added)")
     p.add_argument("--out", default=None,
                    help="run directory (default: runs/baseline-ALGO-MODEL-seedN)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -72,11 +72,19 @@ class BaselineConfig:
     score_at: tuple[float, ...] = ()
 
 
-def _same_config(stored: dict, config: BaselineConfig) -> bool:
-    """Whether a run directory's ``config.json`` is ``config``; a field it lacks (a
-    directory written before the field existed) counts as the field's default."""
+def _added_milestones(stored: dict, config: BaselineConfig) -> tuple[float, ...] | None:
+    """The milestones ``config`` adds to a run directory's ``config.json`` (``()`` when
+    it is the same configuration), or ``None`` when it is another one: any other field
+    differs, or a stored milestone is left out. A field the file lacks (a directory
+    written before the field existed) counts as the field's default. A milestone changes
+    nothing in the training (the scoring puts the random generators back), so one can
+    be added to a stopped training that has not reached it yet."""
     defaults = json.loads(json.dumps(asdict(BaselineConfig())))
-    return {**defaults, **stored} == json.loads(json.dumps(asdict(config)))
+    old, new = {**defaults, **stored}, json.loads(json.dumps(asdict(config)))
+    before, after = set(old.pop("score_at")), set(new.pop("score_at"))
+    if old != new or not before <= after:
+        return None
+    return tuple(sorted(after - before))
 
 
 def _check_milestones(config: BaselineConfig) -> None:
@@ -89,7 +97,11 @@ def _check_milestones(config: BaselineConfig) -> None:
     if bad or len(set(config.score_at)) < len(config.score_at):
         raise InputError(f"--score-at: each budget must be distinct and between 0 and the "
                          f"--budget-seconds {config.budget_seconds:g}, got "
-                         f"{','.join(f'{m:g}' for m in config.score_at)}")
+                         f"{_listed(config.score_at)}")
+
+
+def _listed(budgets) -> str:
+    return ",".join(f"{m:g}" for m in budgets)
 
 
 def _sb3():
@@ -409,15 +421,19 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
     experiment = registry.experiment(config.model)
     os.makedirs(out, exist_ok=True)
     cfg_path, summary_path = os.path.join(out, "config.json"), os.path.join(out, "summary.json")
+    added: tuple[float, ...] = ()
     if os.path.exists(cfg_path):
         with open(cfg_path, encoding="utf-8") as fh:
-            if not _same_config(json.load(fh), config):
-                raise InputError(f"--out {out}: holds a baseline run of another "
-                                 "configuration; use another --out")
+            added = _added_milestones(json.load(fh), config)
+        if added is None:
+            raise InputError(f"--out {out}: holds a baseline run of another "
+                             "configuration; use another --out")
         if os.path.exists(summary_path):
+            if added:
+                raise InputError(f"--score-at {_listed(added)}: the run in {out} is "
+                                 "finished, so it cannot be scored there any more")
             with open(summary_path, encoding="utf-8") as fh:
                 return json.load(fh)
-    terrain_mod.write_json_atomic(cfg_path, asdict(config))
     # one torch thread: on 2 cores beside JAX's threads, two made a 64x64 network's
     # gradient step 16x slower (46 ms against 2.8 ms, mini-batch 64; docs/rl-baseline.md)
     import torch
@@ -445,6 +461,12 @@ def run(out: str, config: BaselineConfig, *, progress: bool = True) -> dict:
         segment = CHECKPOINT_ROLLOUTS * n_steps * config.n_envs
         if os.path.exists(ckpt):
             trained_before = _restore(ckpt, learner, env, curve)
+    passed = [m for m in added
+              if math.ceil(m / config.control_period) <= learner.num_timesteps]
+    if passed:
+        raise InputError(f"--score-at {_listed(passed)}: the stopped training in {out} is "
+                         f"past it already ({learner.num_timesteps} steps)")
+    terrain_mod.write_json_atomic(cfg_path, asdict(config))
     marks = _Milestones(out, config, limit=env.e.limit)
     from tqdm import tqdm
 
