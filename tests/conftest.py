@@ -54,7 +54,11 @@ def _release_compiled_programs():
     A whole-suite process otherwise keeps every executable it ever compiled (7+ GB and
     tens of thousands of memory mappings by the end of the suite; the process crashed
     inside XLA's compiler late in the suite, near the kernel's default
-    ``vm.max_map_count`` of 65530).
+    ``vm.max_map_count`` of 65530), and give the freed heap back to the operating system
+    (without it the resident size only grows, to 4.4 GB by the end of the suite).
     """
+    from manifold_control import memory
+
     yield
     jax.clear_caches()
+    memory.trim_heap()

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from manifold_control import interrupts, profiling, simulate
+from manifold_control import interrupts, memory, profiling, simulate
 from manifold_control import terrain as terrain_mod
 from manifold_control.analysis import limit_cycle, margins
 from manifold_control.control import files
@@ -335,7 +335,10 @@ class RunDir:
 
     def timed(self, phase: str):
         """Context manager adding the wall time of its block to ``phase_s[phase]`` (and
-        recording the part in ``timings.json``)."""
+        recording the part in ``timings.json``); after the block the freed heap goes back
+        to the operating system (:func:`manifold_control.memory.trim_heap`), so a process
+        that runs one phase or seed after another does not keep every earlier one's
+        peak."""
         run = self
 
         class _Timer:
@@ -350,6 +353,7 @@ class RunDir:
                 run.phase_profile[phase] = run.phase_profile.get(phase, profiling.Profile()) \
                     + spent
                 run._save_timings()
+                memory.trim_heap()
 
         return _Timer()
 
