@@ -3,7 +3,7 @@
 glibc's allocator keeps the memory a process has freed (JAX's compiled programs dropped
 by ``jax.clear_caches``, the arrays of finished walks) in its heap for reuse, so the
 resident size of a long process only grows: a test suite that clears its compiled
-programs after each module still ended at 4.4 GB resident. :func:`trim_heap` gives the
+programs after each module still peaked at 4.4 GB resident. :func:`trim_heap` gives the
 free pages back (``malloc_trim``); measured on three test modules, the resident size
 after each fell from about 1.4 GB to 0.4 GB.
 """
