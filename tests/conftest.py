@@ -21,6 +21,7 @@ import jax  # noqa: E402
 import pytest  # noqa: E402
 
 import manifold_control  # noqa: E402, F401  (switches JAX to float64)
+from manifold_control import memory  # noqa: E402
 
 assert jax.config.jax_enable_x64
 # in this process, also the small programs (eager operations, ~0.05 s each) that every
@@ -57,8 +58,6 @@ def _release_compiled_programs():
     ``vm.max_map_count`` of 65530), and give the freed heap back to the operating system
     (without it the resident size only grows, to 4.4 GB by the end of the suite).
     """
-    from manifold_control import memory
-
     yield
     jax.clear_caches()
     memory.trim_heap()

@@ -284,7 +284,7 @@ class RunDir:
             self._check_pieces()
             os.makedirs(os.path.join(out, "rings"), exist_ok=True)
             os.makedirs(os.path.join(out, "measurements"), exist_ok=True)
-            self._parts = self._load_json(TIMINGS)["parts"] if os.path.exists(
+            self._parts = load_piece(self.out, TIMINGS)["parts"] if os.path.exists(
                 self.path(TIMINGS)) else []
         except BaseException:
             self.close()
@@ -388,12 +388,6 @@ class RunDir:
         self.log(f"warning: {message}")
         print(f"warning: {self.out}: {message}", file=sys.stderr)
 
-    def _damaged(self, relpath: str, problem: str) -> DamagedPiece:
-        return damaged(self.out, relpath, problem)
-
-    def _load_json(self, relpath: str) -> Any:
-        return load_piece(self.out, relpath)
-
     def _remove_temporaries(self) -> None:
         removed = 0
         for folder, _, names in os.walk(self.out):
@@ -410,21 +404,21 @@ class RunDir:
             for name in sorted(names):
                 relpath = os.path.relpath(os.path.join(folder, name), self.out)
                 if relpath.endswith(".json") and any(_matches(relpath, p) for p in JSON_PIECES):
-                    self._load_json(relpath)
+                    load_piece(self.out, relpath)
                 elif _matches(relpath, "rings/*.npz"):
                     self._read_ring(relpath)
                 elif relpath == "rough_terrain.json":
                     try:
                         terrain_mod.load(self.path(relpath))
                     except InputError as exc:
-                        raise self._damaged(relpath, str(exc).split(": ", 1)[-1]) from None
+                        raise damaged(self.out, relpath, str(exc).split(": ", 1)[-1]) from None
 
     def _read_ring(self, relpath: str) -> files.ControllerFile:
         path = self.path(relpath)
         try:
             stored = files.load_controller(path, walker=self.walker_name)
         except InputError as exc:
-            raise self._damaged(relpath, str(exc).removeprefix(
+            raise damaged(self.out, relpath, str(exc).removeprefix(
                 f"controller file {path}: ")) from None
         info = stored.metadata["info"]
         n = int(stored.metadata["n_state"])
@@ -433,8 +427,8 @@ class RunDir:
                 and isinstance(info.get("iteration"), int) and isinstance(start, list)
                 and len(start) == n and all(isinstance(v, (int, float)) for v in start)
                 and math.isfinite(info["incline"])):
-            raise self._damaged(relpath, "info lacks a finite incline, an integer iteration "
-                                         f"or a start_state of {n} numbers")
+            raise damaged(self.out, relpath, "info lacks a finite incline, an integer "
+                          f"iteration or a start_state of {n} numbers")
         return stored
 
     def _check_config(self) -> None:
@@ -447,7 +441,8 @@ class RunDir:
         path = self.path("config.json")
         data = config_mod.to_dict(self.config)
         if os.path.exists(path):
-            stored = config_mod.with_added_defaults(self.config, self._load_json("config.json"))
+            stored = config_mod.with_added_defaults(self.config,
+                                                    load_piece(self.out, "config.json"))
             later = [k for k in getattr(self.config, "LATER_SETTINGS", ())
                      if isinstance(stored, dict) and k not in stored and k in data]
             if later and {k: v for k, v in data.items() if k not in later} == stored:
@@ -467,7 +462,7 @@ class RunDir:
         written atomically there."""
         path = self.path(relpath)
         if os.path.exists(path):
-            data = self._load_json(relpath)
+            data = load_piece(self.out, relpath)
             if current is None or current(data):
                 return data
             self.log(f"{relpath} was measured by an older rule: measured again")
@@ -493,7 +488,7 @@ class RunDir:
         path = self.path("rings", f"{branch}_stopped.json")
 
         def load() -> str | None:
-            return (self._load_json(os.path.relpath(path, self.out))["stopped"]
+            return (load_piece(self.out, os.path.relpath(path, self.out))["stopped"]
                     if os.path.exists(path) else None)
 
         def save(why: str) -> None:
