@@ -738,6 +738,18 @@ def padded_breakpoints(k: int) -> int:
     return _bucket(k, 16)
 
 
+#: the fewest lanes of a padded batch of walks (:func:`padded_lanes`): four float64 lanes
+#: are one AVX2 vector, so a smaller batch costs about as much to run, and the few walks
+#: of a small run's trials, validation and margin searches then share one program.
+MIN_LANES = 4
+
+
+def padded_lanes(k: int) -> int:
+    """How many lanes a batch of ``k`` walks is padded to by the callers that pad to share
+    compiled programs (a power of two, >= :data:`MIN_LANES`)."""
+    return _bucket(k, MIN_LANES)
+
+
 def pad_ground(ground: terrain_mod.Terrain) -> terrain_mod.Terrain:
     """``ground`` padded as every rollout pads it (:func:`padded_breakpoints`)."""
     return terrain_mod.pad(ground, padded_breakpoints(int(ground.xs.shape[-1])))

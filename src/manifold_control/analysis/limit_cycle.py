@@ -42,6 +42,7 @@ class LimitCycle:
     jacobian: np.ndarray  #: (n, n) DP at the fixed point
     residual: float  #: max |P(x*) - x*|
     iterations: int
+    effort: float = math.nan  #: int u.u dt over the stride from the fixed point
 
     @property
     def max_multiplier(self) -> float:
@@ -77,13 +78,25 @@ def _stride(walker, policy, params, x, ground, options):
     ok = (res.n_impacts >= 1) & (res.outcome == base.RUNNING)
     return (jnp.where(ok, res.impacts.x_post[0], jnp.nan),
             jnp.where(ok, res.impacts.time[0], jnp.nan),
-            jnp.where(ok, res.impacts.foot[0] - res.foot0, jnp.nan))
+            jnp.where(ok, res.impacts.foot[0] - res.foot0, jnp.nan),
+            jnp.where(ok, res.effort, jnp.nan))
 
 
 _STATIC = ("walker", "policy", "options")
 _stride_jit = jax.jit(_stride, static_argnames=_STATIC)
-_stride_jac = jax.jit(jax.jacfwd(lambda walker, policy, params, x, ground, options: _stride(
-    walker, policy, params, x, ground, options)[0], argnums=3), static_argnums=(0, 1, 5))
+
+
+def _stride_and_jacobian(walker, policy, params, x, ground, options):
+    """The stride (:func:`_stride`) and the forward-mode Jacobian of its post-impact state,
+    from one program: Newton's method needs both at every iterate."""
+    def post(y):
+        out = _stride(walker, policy, params, y, ground, options)
+        return out[0], out
+    jac, stride = jax.jacfwd(post, has_aux=True)(x)
+    return stride, jac
+
+
+_stride_and_jacobian_jit = jax.jit(_stride_and_jacobian, static_argnames=_STATIC)
 
 
 def stride_map(walker: base.Walker, policy: simulate.Policy, params: Any, x: jax.Array, *,
@@ -97,14 +110,27 @@ def stride_map(walker: base.Walker, policy: simulate.Policy, params: Any, x: jax
     """
     stride = _stride_jit(walker, policy, params, jnp.asarray(x, jnp.float64), ground, options)
     profiling.record_simulated(jnp.nan_to_num(stride[1]))
-    return stride
+    return stride[:3]
+
+
+def stride_and_jacobian(walker: base.Walker, policy: simulate.Policy, params: Any,
+                        x: jax.Array, *, ground: terrain.Terrain,
+                        options: simulate.SimOptions = simulate.SimOptions(),
+                        ) -> tuple[tuple[jax.Array, ...], jax.Array]:
+    """:func:`stride_map`'s three arrays and the stride's effort ``int u.u dt``, and DP
+    (n, n), the forward-mode derivative of its post-impact state, from one compiled
+    program."""
+    stride, jac = _stride_and_jacobian_jit(walker, policy, params,
+                                           jnp.asarray(x, jnp.float64), ground, options)
+    profiling.record_simulated(jnp.nan_to_num(stride[1]))
+    return stride, jac
 
 
 def stride_jacobian(walker: base.Walker, policy: simulate.Policy, params: Any, x: jax.Array, *,
                     ground: terrain.Terrain,
                     options: simulate.SimOptions = simulate.SimOptions()) -> jax.Array:
     """DP (n, n): forward-mode derivative of the stride map's post-impact state."""
-    return _stride_jac(walker, policy, params, jnp.asarray(x, jnp.float64), ground, options)
+    return stride_and_jacobian(walker, policy, params, x, ground=ground, options=options)[1]
 
 
 def fixed_point(walker: base.Walker, policy: simulate.Policy, params: Any, guess: Any, *,
@@ -112,39 +138,36 @@ def fixed_point(walker: base.Walker, policy: simulate.Policy, params: Any, guess
                 tol: float = 1e-11, max_iter: int = 30) -> LimitCycle:
     """Newton's method on ``P(x) - x = 0`` with the autodiff Jacobian of the stride map.
 
+    Each iterate's stride and Jacobian come from one program
+    (:func:`stride_and_jacobian`); the converged iterate's are the cycle's.
+
     Raises:
         NoLimitCycle: when an iterate falls or Newton does not converge.
     """
-    def p(x):
-        return stride_map(walker, policy, params, x, ground=ground, options=options)[0]
-
-    def jac_fn(x):
-        return stride_jacobian(walker, policy, params, x, ground=ground, options=options)
     x = jnp.asarray(guess, dtype=jnp.float64)
     residual = math.inf
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (reported)
-        px = p(x)
-        r = px - x
+        (x_next, period, disp, effort), jac = stride_and_jacobian(walker, policy, params, x,
+                                                          ground=ground, options=options)
+        r = x_next - x
         if not bool(jnp.all(jnp.isfinite(r))):
             raise NoLimitCycle("the walker fell or took no step during Newton's method")
         residual = float(jnp.max(jnp.abs(r)))
         if residual < tol:
             break
-        jac = jac_fn(x)
         dx = jnp.linalg.solve(jac - jnp.eye(x.shape[0]), -r)
         # damped step: a full Newton step can jump off the basin of the stride map
         scale = min(1.0, 0.2 / float(jnp.max(jnp.abs(dx))))
         x = x + scale * dx
     else:
         raise NoLimitCycle(f"Newton's method did not converge (residual {residual:.2e})")
-    x_next, period, disp = stride_map(walker, policy, params, x, ground=ground, options=options)
-    jac = np.asarray(jac_fn(x))
+    jac = np.asarray(jac)
     mult = np.linalg.eigvals(jac)
     mult = mult[np.argsort(-np.abs(mult), kind="stable")]
     step = float(jnp.linalg.norm(disp))
     return LimitCycle(np.asarray(x), float(period), step, step / float(period), mult, jac,
-                      float(jnp.max(jnp.abs(x_next - x))), it)
+                      residual, it, float(effort))
 
 
 def classify_loss(before: LimitCycle, after: LimitCycle | None) -> str:

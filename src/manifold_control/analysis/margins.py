@@ -57,7 +57,8 @@ def walk_inclines(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
                   options: simulate.SimOptions = simulate.SimOptions()) -> np.ndarray:
     """Outcome codes (K,) of walking ``seconds`` from x0 on each constant slope.
 
-    The batch is padded to a power of two (repeating the last incline), so the margin
+    The batch is padded to a power of two, at least four (:func:`simulate.padded_lanes`;
+    repeating the last incline), so the margin
     searches of many controllers, whose grids differ in length, share a few compiled
     programs: a compass ring's 10 s batch compiles in ~20 s and runs in ~0.15 s. The
     padding's walks are not counted as simulated time.
@@ -65,7 +66,7 @@ def walk_inclines(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
     inclines = np.asarray(inclines, dtype=float)
     count = inclines.size
     inclines = np.concatenate(
-        [inclines, np.full((1 << (count - 1).bit_length()) - count, inclines[-1])])
+        [inclines, np.full(simulate.padded_lanes(count) - count, inclines[-1])])
     grounds = terrain.Terrain(jnp.tile(jnp.array([0.0, 1.0]), (inclines.size, 1)),
                               jnp.stack([jnp.zeros(inclines.size), jnp.tan(inclines)], axis=1))
     x0s = jnp.broadcast_to(jnp.asarray(x0, jnp.float64), (inclines.size, walker.n_state))

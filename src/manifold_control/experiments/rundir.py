@@ -524,17 +524,9 @@ def measure(walker, policy: simulate.Policy, params: Any, x0: Any, *, incline: f
     try:
         cyc = limit_cycle.fixed_point(walker, policy, params, x0,
                                       ground=terrain_mod.slope(incline), options=opts)
-        # one stride from the fixed point; the time bound is the same for every
-        # controller (it is static: a bound of a few periods compiled a new program for
-        # each ring) and the loop stops at the heel strike
-        one = simulate.rollout(walker, policy, params, cyc.fixed_point,
-                               ground=terrain_mod.slope(incline),
-                               seconds=2.0 * opts.max_step_time,
-                               options=simulate.SimOptions(dt=dt, stop_after=1, max_impacts=1,
-                                                           early_exit=True))
         floquet = {"multipliers": [float(abs(v)) for v in cyc.multipliers],
                    "stable": cyc.stable, "period": cyc.period, "step_length": cyc.step_length,
-                   "speed": cyc.speed, "cost": float(one.effort) / cyc.step_length,
+                   "speed": cyc.speed, "cost": cyc.effort / cyc.step_length,
                    "fixed_point": [float(v) for v in cyc.fixed_point]}
     except limit_cycle.NoLimitCycle as exc:
         floquet = {"multipliers": None, "stable": False, "note": str(exc)}

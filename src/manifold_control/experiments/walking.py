@@ -229,7 +229,12 @@ def walk_outcomes(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
     ``grounds``). ``breakpoints``: pad the terrains to at least this many
     (:func:`terrain.pad`), so that sets of terrains of different lengths share one
     compiled program. ``lanes``: only the first ``lanes`` walks count as simulated time
-    (the rest pad the batch, :func:`simulate.rollout_batch`)."""
+    (the rest pad the batch, :func:`simulate.rollout_batch`). Fewer than
+    :data:`simulate.MIN_LANES` terrains are walked with copies of the last one besides, so
+    that the few walks of a small run share one compiled program."""
+    count = len(grounds)
+    lanes = count if lanes is None else lanes
+    grounds = list(grounds) + [grounds[-1]] * (simulate.MIN_LANES - count)
     stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
     stacked = terrain_mod.pad(stacked, max(breakpoints, int(stacked.xs.shape[-1])))
     if seconds is None:
@@ -242,7 +247,7 @@ def walk_outcomes(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
         goal_x=jnp.array([g.end_x for g in grounds]), options=opts, batch_ground=True,
         lanes=lanes)
     return [walk_outcome(jax.tree_util.tree_map(lambda a, i=i: a[i], res), g.end_x)
-            for i, g in enumerate(grounds)]
+            for i, g in enumerate(grounds[:count])]
 
 
 def outcome_counts(outcomes: list[str]) -> dict[str, int]:
