@@ -4,6 +4,8 @@
 computed before the experiments became specs of one engine; a run must reproduce it: the
 same keys, names, outcomes and counts, and every number to a relative 1e-6 (what XLA's
 code generation on another x86-64 CPU may change; on one machine they agree exactly).
+The gait costs J (``cost``, ``cost_ratio_to_hzd``) were recomputed once, when J came to
+end at the heel strike instead of at the end of its RK4 step; nothing else changed then.
 """
 
 import json

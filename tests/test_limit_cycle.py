@@ -48,9 +48,9 @@ class _ConstantHipTorque:
 
 def test_a_cycles_effort_is_its_torque_squared_times_its_period(compass):
     """One program gives Newton's stride, its Jacobian and its effort: under a constant
-    torque tau the effort is tau^2 times the stride's time, which runs to the end of the
-    RK4 step of the heel strike (the rest of that step is integrated after the reset),
-    and the stride and Jacobian are those of ``stride_map`` and ``stride_jacobian``."""
+    torque tau the effort is tau^2 T, up to the heel strike (not to the end of its RK4
+    step, whose rest is integrated after the reset), and the stride and Jacobian are
+    those of ``stride_map`` and ``stride_jacobian``."""
     import jax.numpy as jnp
     import numpy as np
 
@@ -59,8 +59,7 @@ def test_a_cycles_effort_is_its_torque_squared_times_its_period(compass):
     policy, tau, ground = _ConstantHipTorque(), jnp.float64(0.05), terrain.slope(-0.0525)
     cyc = limit_cycle.fixed_point(compass, policy, tau, compass.default_state(), ground=ground)
     assert cyc.residual < 1e-11 and cyc.stable
-    dt = simulate.SimOptions().dt
-    assert cyc.effort == pytest.approx(0.05 ** 2 * dt * np.ceil(cyc.period / dt), rel=1e-12)
+    assert cyc.effort == pytest.approx(0.05 ** 2 * cyc.period, rel=1e-12)
     (x_post, period, disp, effort), jac = limit_cycle.stride_and_jacobian(
         compass, policy, tau, cyc.fixed_point, ground=ground)
     alone = limit_cycle.stride_map(compass, policy, tau, cyc.fixed_point, ground=ground)

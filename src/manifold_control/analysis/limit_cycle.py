@@ -79,7 +79,7 @@ def _stride(walker, policy, params, x, ground, options):
     return (jnp.where(ok, res.impacts.x_post[0], jnp.nan),
             jnp.where(ok, res.impacts.time[0], jnp.nan),
             jnp.where(ok, res.impacts.foot[0] - res.foot0, jnp.nan),
-            jnp.where(ok, res.effort, jnp.nan))
+            jnp.where(ok, res.impacts.effort[0], jnp.nan))
 
 
 _STATIC = ("walker", "policy", "options")

@@ -339,7 +339,7 @@ def measure_gait(
         "speed": cycle.speed,
         "step_length": cycle.step_length,
         "period": cycle.period,
-        "cost": float(res.effort) / cycle.step_length,
+        "cost": float(res.impacts.effort[0]) / cycle.step_length,
         "multipliers": [float(abs(m)) for m in cycle.multipliers],
         "peak_torque": float(np.max(np.abs(np.asarray(us)))),
         "stable": cycle.stable,
