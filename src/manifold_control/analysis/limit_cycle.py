@@ -148,8 +148,8 @@ def fixed_point(walker: base.Walker, policy: simulate.Policy, params: Any, guess
     residual = math.inf
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (reported)
-        (x_next, period, disp, effort), jac = stride_and_jacobian(walker, policy, params, x,
-                                                          ground=ground, options=options)
+        (x_next, period, disp, effort), jac = stride_and_jacobian(
+            walker, policy, params, x, ground=ground, options=options)
         r = x_next - x
         if not bool(jnp.all(jnp.isfinite(r))):
             raise NoLimitCycle("the walker fell or took no step during Newton's method")
