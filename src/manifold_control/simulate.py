@@ -738,9 +738,10 @@ def padded_breakpoints(k: int) -> int:
     return _bucket(k, 16)
 
 
-#: the fewest lanes of a padded batch of walks (:func:`padded_lanes`): four float64 lanes
-#: are one AVX2 vector, so a smaller batch costs about as much to run, and the few walks
-#: of a small run's trials, validation and margin searches then share one program.
+#: the fewest lanes of a padded batch of walks (:func:`padded_lanes`): the few walks of a
+#: small run's trials, validation and margin searches then share one program. Running
+#: the extra lanes costs milliseconds (a 10 s passive compass walk: 39 ms in 4 lanes,
+#: 22 ms in 2), compiling another program seconds.
 MIN_LANES = 4
 
 
