@@ -222,19 +222,18 @@ def walk_named(name: str, terrain_path: str, *, seconds: float | None = None,
 def walk_outcomes(walker: base.Walker, policy: simulate.Policy, params: Any, x0: Any,
                   grounds: list[terrain_mod.TileTerrain], *,
                   dt: float = simulate.SimOptions().dt, breakpoints: int = 0,
-                  seconds: float | None = None, lanes: int | None = None) -> list[str]:
+                  seconds: float | None = None, at_least: int = 0) -> list[str]:
     """The outcome of a blind walk from ``x0`` over each of ``grounds``, walked at once
     (``vmap`` over terrains); a walk succeeds when its stance foot reaches the end of its
     terrain within ``seconds`` (default: the longest :func:`default_seconds` of
     ``grounds``). ``breakpoints``: pad the terrains to at least this many
     (:func:`terrain.pad`), so that sets of terrains of different lengths share one
-    compiled program. ``lanes``: only the first ``lanes`` walks count as simulated time
-    (the rest pad the batch, :func:`simulate.rollout_batch`). Fewer than
-    :data:`simulate.MIN_LANES` terrains are walked with copies of the last one besides, so
-    that the few walks of a small run share one compiled program."""
+    compiled program. The batch is padded with copies of the last terrain to at least
+    ``at_least`` walks and :data:`simulate.MIN_LANES` (so that the few walks of a small
+    run share one compiled program); the copies are not counted as simulated time
+    (:func:`simulate.rollout_batch`) and their outcomes are not returned."""
     count = len(grounds)
-    lanes = count if lanes is None else lanes
-    grounds = list(grounds) + [grounds[-1]] * (simulate.MIN_LANES - count)
+    grounds = list(grounds) + [grounds[-1]] * (max(at_least, simulate.MIN_LANES) - count)
     stacked = terrain_mod.stack([g.to_arrays() for g in grounds])
     stacked = terrain_mod.pad(stacked, max(breakpoints, int(stacked.xs.shape[-1])))
     if seconds is None:
@@ -245,7 +244,7 @@ def walk_outcomes(walker: base.Walker, policy: simulate.Policy, params: Any, x0:
         walker, policy, params, x0s, ground=stacked, seconds=seconds,
         foot0=jnp.array([[g.start_x, 0.0] for g in grounds]),
         goal_x=jnp.array([g.end_x for g in grounds]), options=opts, batch_ground=True,
-        lanes=lanes)
+        lanes=count)
     return [walk_outcome(jax.tree_util.tree_map(lambda a, i=i: a[i], res), g.end_x)
             for i, g in enumerate(grounds[:count])]
 
@@ -294,11 +293,10 @@ def walk_until_failures(walker: base.Walker, policy: simulate.Policy, params: An
     outcomes: dict[int, str] = {}
     for at in range(0, n, chunk):
         part = order[at:at + chunk]
-        padded = part + [part[-1]] * (min(chunk, n) - len(part))
-        walked = walk_outcomes(walker, policy, params, x0, [grounds[i] for i in padded],
+        walked = walk_outcomes(walker, policy, params, x0, [grounds[i] for i in part],
                                dt=dt, breakpoints=breakpoints, seconds=seconds,
-                               lanes=len(part))
-        outcomes.update(zip(part, walked[:len(part)], strict=True))
+                               at_least=min(chunk, n))
+        outcomes.update(zip(part, walked, strict=True))
         failed = sum(o != "success" for o in outcomes.values())
         if most_failures is not None and failed > most_failures and len(outcomes) < n:
             break
